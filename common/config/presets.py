@@ -1,0 +1,40 @@
+"""Named presets, as partial config trees merged over the dataclass defaults.
+
+- `paper`: the reference's DMC settings (DreamerPro, batch 50 x 51, 1M env steps). GPU work.
+- `small`: a CPU preset that learns an easy task on a 2-core machine within about an hour.
+- `debug`: tests; milliseconds per update.
+"""
+
+PRESETS: dict[str, dict] = {
+    "paper": {},
+    "small": {
+        "model": {
+            "encoder": {"depth": 16},
+            "decoder": {"depth": 16},
+            "rssm": {"deter": 100, "hidden": 100, "stoch": 16},
+            "reward": {"layers": 2, "units": 200},
+            "critic": {"layers": 2, "units": 200},
+            "actor": {"layers": 2, "units": 200},
+        },
+        "agent": {"proto": {"num_prototypes": 256, "freeze_iters": 500}},
+        "train": {"batch": 16, "length": 32, "steps": 100_000, "prefill": 2000, "pretrain": 20,
+                  "eval_every": 5000, "eval_eps": 3, "log_every": 1000, "checkpoint_every": 200},
+    },
+    "debug": {
+        "model": {
+            "encoder": {"depth": 4},
+            "decoder": {"depth": 4},
+            "rssm": {"deter": 16, "hidden": 16, "stoch": 4},
+            "reward": {"layers": 1, "units": 16},
+            "critic": {"layers": 1, "units": 16},
+            "actor": {"layers": 1, "units": 16},
+        },
+        "agent": {"proto": {"num_prototypes": 8, "dim": 8, "freeze_iters": 2},
+                  "act": {"num_prototypes": 4},
+                  "behavior": {"horizon": 4, "slow_target_update": 2, "entropy_samples": 4,
+                               "mode_samples": 4}},
+        "train": {"batch": 2, "length": 8, "steps": 2000, "prefill": 100, "pretrain": 1,
+                  "eval_every": 1000, "eval_eps": 1, "log_every": 100, "checkpoint_every": 5},
+        "env": {"time_limit": 100},
+    },
+}

@@ -1,0 +1,28 @@
+"""The root of the configuration tree."""
+from dataclasses import dataclass, field
+
+from .agent import AgentConfig, BehaviorConfig
+from .env import EnvConfig
+from .model import ModelConfig
+from .net import CloudConfig, EdgeConfig, TransportConfig
+from .train import TrainConfig
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is wrong; the message names the dotted key."""
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "paper"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    edge: EdgeConfig = field(default_factory=EdgeConfig)
+    cloud: CloudConfig = field(default_factory=CloudConfig)
+
+
+__all__ = ["AgentConfig", "BehaviorConfig", "CloudConfig", "Config", "ConfigError", "EdgeConfig",
+           "EnvConfig", "ModelConfig", "TrainConfig", "TransportConfig"]
