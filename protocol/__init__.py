@@ -1,1 +1,15 @@
-"""protocol layer."""
+"""The wire contract between edges and the cloud: message types, their codec, key expressions.
+
+    from selfdreamer.protocol import EpisodeChunk, encode, decode, ProtocolError, keys
+    data = encode(chunk)                      # validates, then bytes; len(data) is the wire size
+    chunk = decode(data, expect=EpisodeChunk) # raises ProtocolError, and only that, on bad input
+
+protocol/README.md documents the bytes exactly. No torch here; zenoh only in transport.py.
+"""
+from . import keys
+from .codec import decode, encode
+from .errors import ProtocolError
+from .messages import Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult, PolicyWeights
+
+__all__ = ["EpisodeChunk", "PolicyWeights", "Ack", "EdgeStats", "CloudStats", "EvalRequest",
+           "EvalResult", "encode", "decode", "ProtocolError", "keys"]

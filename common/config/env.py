@@ -15,3 +15,5 @@ class EnvConfig:
     natural_background: bool = False   # section 4 of the paper: video where blue dominates
     background_dir: str = ""           # training videos; empty = procedural moving background
     eval_background_dir: str = ""      # held-out videos for evaluation; empty = background_dir
+    background_max_videos: int = 100   # DreamerPro: at most 100 videos of the folder (shuffled by seed)
+    background_max_frames: int = 1000  # frames decoded per video (DreamerPro reads the first 1000)

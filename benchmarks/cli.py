@@ -1,0 +1,35 @@
+"""`selfdreamer-bench NAME [args]`: dispatches to a benchmark module's `main(argv) -> int`.
+
+Modules are imported only when chosen, so a benchmark's heavy imports (torch, rendering) never slow
+the others. To add one, add `name: "selfdreamer.benchmarks.module"` to COMMANDS.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, str] = {
+    "bandwidth": "selfdreamer.benchmarks.bandwidth",       # uplink bytes: masking + codec vs PNG
+    "render-fast": "selfdreamer.benchmarks.render_fast",   # fast renderer: speed and pixel difference
+}
+
+
+def usage() -> str:
+    names = "\n".join(f"  {name:<14} {COMMANDS[name]}" for name in sorted(COMMANDS))
+    return f"usage: selfdreamer-bench NAME [args]   (NAME --help for its options)\n\nbenchmarks:\n{names}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"selfdreamer-bench: unknown benchmark {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(COMMANDS[name]).main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

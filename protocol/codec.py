@@ -1,0 +1,286 @@
+"""Bytes on the wire: envelope + zstd(msgpack header + raw little-endian array buffers).
+
+    envelope (24 bytes, little-endian)   payload (payload_len bytes)
+    magic version kind flags              one zstd frame of the body:
+    payload_len body_len header_len crc     header (msgpack map, header_len bytes), zero pad to 8,
+                                            array buffers, each zero-padded to a multiple of 8
+
+protocol/README.md is the normative description; this file implements it. decode() trusts
+nothing: every length is checked against a fixed cap before anything is allocated for it, the
+checksum is verified before decompression, the zstd frame may not expand past the declared body
+length, msgpack is unpacked with limits, and the message is re-validated field by field.
+Decoded arrays are read-only views into the decompressed body (no copy).
+"""
+import math
+import struct
+import threading
+import zlib
+
+import msgpack
+import numpy as np
+import zstandard
+
+from . import messages
+from .errors import ProtocolError, short
+from .messages import SPECS, KINDS, TYPES, Array, ArrayMap
+
+MAGIC = b"SDRM"
+VERSION = 1
+FLAG_ZSTD = 0x01              # bit 0: the payload is one zstd frame (always set in version 1)
+ENVELOPE = struct.Struct("<4sHBBIIII")
+ENVELOPE_SIZE = ENVELOPE.size  # 24
+CRC_OFFSET = 20               # the crc covers envelope bytes [0, 20) and then the payload
+ALIGN = 8
+
+MAX_BODY_BYTES = 64 << 20     # decompressed body; the decompression-bomb bound
+MAX_PAYLOAD_BYTES = MAX_BODY_BYTES + (1 << 20)   # zstd may expand incompressible data slightly
+MAX_HEADER_BYTES = 2 << 20
+DEFAULT_LEVEL = 8             # see README "Compression": the plateau of ratio, ~0.1 ms per frame
+LEVELS = range(1, 20)
+
+_DESCRIPTOR_KEYS = {"dtype", "shape", "offset", "length"}
+_local = threading.local()    # zstd contexts are not thread-safe: one set per thread
+
+
+def _compressor(level: int) -> zstandard.ZstdCompressor:
+    cache = _local.__dict__.setdefault("compressors", {})
+    if level not in cache:
+        cache[level] = zstandard.ZstdCompressor(level=level, write_content_size=True,
+                                                write_checksum=False)
+    return cache[level]
+
+
+def _decompressor() -> zstandard.ZstdDecompressor:
+    if not hasattr(_local, "decompressor"):
+        _local.decompressor = zstandard.ZstdDecompressor()
+    return _local.decompressor
+
+
+def _align(n: int) -> int:
+    return -(-n // ALIGN) * ALIGN
+
+
+# ---------------------------------------------------------------- encode
+def encode(msg, level: int = DEFAULT_LEVEL) -> bytes:
+    """Validate ``msg`` and return its bytes on the wire. len() of the result is the wire size."""
+    if isinstance(level, bool) or not isinstance(level, int) or level not in LEVELS:
+        raise ProtocolError("level", f"{short(level)} not in 1..19")
+    values = messages.validate(msg)
+    header, arrays = _header(type(msg), values)
+    header_bytes = msgpack.packb(header, use_bin_type=True)
+    if len(header_bytes) > MAX_HEADER_BYTES:
+        raise ProtocolError("header_len", f"{len(header_bytes)} bytes exceeds MAX_HEADER_BYTES "
+                                          f"{MAX_HEADER_BYTES}")
+    pieces = [header_bytes, bytes(_align(len(header_bytes)) - len(header_bytes))]
+    for array in arrays:
+        pieces += [array, bytes(_align(array.nbytes) - array.nbytes)]
+    body_len = sum(len(p) if isinstance(p, bytes) else p.nbytes for p in pieces)
+    if body_len > MAX_BODY_BYTES:
+        raise ProtocolError("body_len", f"{body_len} bytes exceeds MAX_BODY_BYTES {MAX_BODY_BYTES}")
+    # one zstd frame over the whole body: the frames of a chunk are compressed together
+    zobj = _compressor(level).compressobj(size=body_len)
+    payload = b"".join([zobj.compress(p) for p in pieces if len(p)] + [zobj.flush()])
+    return pack_envelope(KINDS[type(msg)], FLAG_ZSTD, body_len, len(header_bytes), payload)
+
+
+def wire_size(msg, level: int = DEFAULT_LEVEL) -> int:
+    """Bytes this message occupies on the wire: exactly len(encode(msg)). When you hold the
+    encoded bytes already, len(data) is the same number (and costs nothing)."""
+    return len(encode(msg, level))
+
+
+def _header(cls, values):
+    """The msgpack header map and the arrays (flat uint8 views, in the order of their offsets)."""
+    header, arrays, offset = {}, [], 0
+
+    def describe(array):
+        nonlocal offset
+        flat = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<")).reshape(-1).view(np.uint8)
+        arrays.append(flat)
+        desc = {"dtype": array.dtype.newbyteorder("<").str, "shape": list(array.shape),
+                "offset": offset, "length": flat.nbytes}
+        offset += _align(flat.nbytes)
+        return desc
+
+    for name, kind in SPECS[cls]:
+        value = values[name]
+        if isinstance(kind, Array):
+            header[name] = describe(value)
+        elif isinstance(kind, ArrayMap):
+            header[name] = {key: describe(array) for key, array in value.items()}
+        else:
+            header[name] = value
+    return header, arrays
+
+
+def pack_envelope(kind: int, flags: int, body_len: int, header_len: int, payload: bytes) -> bytes:
+    """Envelope + payload with the crc computed. Public so tests can build hostile inputs that
+    pass the checksum and reach the deeper checks."""
+    head = ENVELOPE.pack(MAGIC, VERSION, kind, flags, len(payload), body_len, header_len, 0)
+    crc = zlib.crc32(payload, zlib.crc32(head[:CRC_OFFSET]))
+    return head[:CRC_OFFSET] + struct.pack("<I", crc) + payload
+
+
+# ---------------------------------------------------------------- decode
+def decode(data, expect=None):
+    """Parse and validate one message. Raises ProtocolError, and only that, on any bad input.
+
+    ``expect``: a message class; a message of another kind is refused."""
+    if expect is not None and not (isinstance(expect, type) and expect in KINDS):
+        raise ProtocolError("expect", f"{short(expect)} is not a protocol message type")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError("data", f"expected bytes, got {type(data).__name__}")
+    data = memoryview(data)
+    if not data.c_contiguous or data.ndim != 1 or data.format not in ("B", "b", "c"):
+        data = memoryview(data.tobytes())   # e.g. a strided or typed view: one flat copy
+    cls, body_len, header_len, payload = _open_envelope(data, expect)
+    body = _decompress(payload, body_len)
+    header = _unpack_header(body[:header_len])
+    raw = _fields(cls, header, body, header_len)
+    return cls(**messages.validate(cls(**raw)))
+
+
+def _open_envelope(data: memoryview, expect):
+    if len(data) < ENVELOPE_SIZE:
+        raise ProtocolError("envelope", f"truncated: {len(data)} bytes, an envelope has {ENVELOPE_SIZE}")
+    magic, version, kind, flags, payload_len, body_len, header_len, crc = ENVELOPE.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("magic", f"{magic!r}, expected {MAGIC!r}")
+    if version != VERSION:
+        raise ProtocolError("version", f"{version}: this decoder reads format version {VERSION} only")
+    if payload_len > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("payload_len", f"{payload_len} exceeds MAX_PAYLOAD_BYTES {MAX_PAYLOAD_BYTES}")
+    if payload_len != len(data) - ENVELOPE_SIZE:
+        raise ProtocolError("payload_len", f"declares {payload_len} bytes but {len(data) - ENVELOPE_SIZE} "
+                                           "follow the envelope (truncated or trailing data)")
+    payload = data[ENVELOPE_SIZE:]
+    actual = zlib.crc32(payload, zlib.crc32(data[:CRC_OFFSET]))
+    if actual != crc:
+        raise ProtocolError("checksum", f"crc32 in envelope 0x{crc:08x}, computed 0x{actual:08x}")
+    if kind not in TYPES:
+        raise ProtocolError("kind", f"{kind} is not a known message kind {sorted(TYPES)}")
+    cls = TYPES[kind]
+    if expect is not None and cls is not expect:
+        raise ProtocolError("kind", f"got {cls.__name__} ({kind}), expected {expect.__name__} "
+                                    f"({KINDS[expect]})")
+    if flags != FLAG_ZSTD:
+        raise ProtocolError("flags", f"0x{flags:02x}, version {VERSION} requires 0x{FLAG_ZSTD:02x}")
+    if body_len > MAX_BODY_BYTES:
+        raise ProtocolError("body_len", f"{body_len} exceeds MAX_BODY_BYTES {MAX_BODY_BYTES}")
+    if not 1 <= header_len <= min(body_len, MAX_HEADER_BYTES):
+        raise ProtocolError("header_len", f"{header_len} not in 1..min(body_len {body_len}, "
+                                          f"MAX_HEADER_BYTES {MAX_HEADER_BYTES})")
+    return cls, body_len, header_len, payload
+
+
+def _decompress(payload: memoryview, body_len: int) -> bytes:
+    # python-zstandard allocates the frame header's content size as it stands, so compare that
+    # with our own bound first; without one, max_output_size caps the allocation at body_len.
+    try:
+        declared = zstandard.get_frame_parameters(payload).content_size
+    except zstandard.ZstdError as error:
+        raise ProtocolError("payload", f"not a zstd frame: {error}") from None
+    if declared != zstandard.CONTENTSIZE_UNKNOWN and declared != body_len:
+        raise ProtocolError("body_len", f"envelope declares {body_len} bytes, the zstd frame "
+                                        f"header {declared}")
+    try:
+        body = _decompressor().decompress(payload, max_output_size=body_len, allow_extra_data=False)
+    except zstandard.ZstdError as error:
+        raise ProtocolError("payload", f"zstd frame does not decode to at most body_len {body_len} "
+                                       f"bytes: {error}") from None
+    if len(body) != body_len:
+        raise ProtocolError("body_len", f"declares {body_len} bytes, the zstd frame holds {len(body)}")
+    return body
+
+
+def _no_ext(code, data):
+    raise ValueError(f"msgpack ext type {code} is not allowed")
+
+
+def _unpack_header(raw: bytes) -> dict:
+    try:
+        header = msgpack.unpackb(
+            raw, raw=False, strict_map_key=True, use_list=True, ext_hook=_no_ext,
+            max_str_len=MAX_HEADER_BYTES, max_bin_len=0,
+            max_ext_len=0, max_array_len=messages.MAX_RETURNS, max_map_len=messages.MAX_TENSORS)
+    except Exception as error:   # a foreign parser's many error types, all meaning "bad header"
+        raise ProtocolError("header", f"not a valid msgpack map: {type(error).__name__}: {error}") from None
+    if not isinstance(header, dict):
+        raise ProtocolError("header", f"expected a msgpack map, got {type(header).__name__}")
+    return header
+
+
+def _fields(cls, header: dict, body: bytes, header_len: int) -> dict:
+    """Header values, with array descriptors replaced by read-only arrays over ``body``."""
+    names = [name for name, _ in SPECS[cls]]
+    missing = [n for n in names if n not in header]
+    if missing:
+        raise ProtocolError(f"{cls.__name__}.{missing[0]}", "missing from the header")
+    extra = [k for k in header if k not in names]
+    if extra:
+        raise ProtocolError(f"{cls.__name__}", f"unexpected field {short(extra[0])}")
+    raw, slots = {}, []   # slot: (offset, length, dtype, shape, where, target dict, key in it)
+    for name, kind in SPECS[cls]:
+        where, value = f"{cls.__name__}.{name}", header[name]
+        if isinstance(kind, Array):
+            slots.append((*_descriptor(where, value, (kind.dtype,)), where, raw, name))
+        elif isinstance(kind, ArrayMap):
+            if not isinstance(value, dict):
+                raise ProtocolError(where, f"expected a map of array descriptors, got {type(value).__name__}")
+            raw[name] = tensors = {}
+            for key, desc in value.items():
+                slots.append((*_descriptor(f"{where}[{short(key)}]", desc, kind.dtypes), f"{where}[{short(key)}]",
+                              tensors, key))
+        else:
+            raw[name] = value
+    _place(slots, body, header_len)
+    return raw
+
+
+def _descriptor(where, desc, dtypes):
+    if not isinstance(desc, dict) or set(desc) != _DESCRIPTOR_KEYS:
+        got = sorted(desc) if isinstance(desc, dict) else type(desc).__name__
+        raise ProtocolError(where, f"array descriptor must have keys {sorted(_DESCRIPTOR_KEYS)}, got {short(got)}")
+    wanted = {d.newbyteorder("<").str: d for d in dtypes}
+    if not isinstance(desc["dtype"], str) or desc["dtype"] not in wanted:
+        raise ProtocolError(where, f"dtype {short(desc['dtype'])}, expected {' or '.join(wanted)}")
+    dtype, shape = np.dtype(desc["dtype"]), desc["shape"]
+    if (not isinstance(shape, list) or len(shape) > messages.MAX_TENSOR_NDIM
+            or not all(type(d) is int and 0 <= d <= messages.MAX_TENSOR_DIM for d in shape)):
+        raise ProtocolError(where, f"shape {short(shape)} is not a list of at most "
+                                   f"{messages.MAX_TENSOR_NDIM} sizes in 0..{messages.MAX_TENSOR_DIM}")
+    if dtype.itemsize * math.prod(d for d in shape if d) > MAX_BODY_BYTES:   # numpy's size overflow
+        raise ProtocolError(where, f"shape {short(shape)} exceeds MAX_BODY_BYTES {MAX_BODY_BYTES}")
+    length = dtype.itemsize * math.prod(shape)
+    for key in ("offset", "length"):
+        if type(desc[key]) is not int or not 0 <= desc[key] <= MAX_BODY_BYTES:
+            raise ProtocolError(where, f"{key} {short(desc[key])} not in 0..{MAX_BODY_BYTES}")
+    if desc["length"] != length:
+        raise ProtocolError(where, f"length {desc['length']} but shape {short(shape)} of {dtype.str} "
+                                   f"needs {length} bytes")
+    return desc["offset"], length, dtype, tuple(shape)
+
+
+def _place(slots, body: bytes, header_len: int):
+    """Arrays tile the data region in offset order, each padded with zeros to a multiple of 8,
+    and the region ends exactly at the end of the body: no byte of the body is unaccounted for."""
+    data_start = _align(header_len)
+    if data_start > len(body) or body[header_len:data_start].strip(b"\0"):
+        raise ProtocolError("header_len", f"{header_len}: the header must be followed by zero "
+                                          f"padding to {data_start} within the {len(body)}-byte body")
+    cursor = data_start
+    for offset, length, dtype, shape, where, target, key in sorted(slots, key=lambda s: s[0]):
+        start = data_start + offset
+        if start != cursor:
+            raise ProtocolError(where, f"offset {offset}, expected {cursor - data_start} (arrays are "
+                                       "contiguous, each padded to a multiple of 8)")
+        end = start + length
+        if _align(end) > len(body):
+            raise ProtocolError(where, f"offset {offset} + length {length} runs past the body "
+                                       f"({len(body) - data_start} data bytes)")
+        if body[end:_align(end)].strip(b"\0"):
+            raise ProtocolError(where, "padding after the array is not zero")
+        target[key] = np.frombuffer(body, dtype, count=length // dtype.itemsize, offset=start).reshape(shape)
+        cursor = _align(end)
+    if cursor != len(body):
+        raise ProtocolError("body_len", f"{len(body)} bytes, but header and arrays account for {cursor}")

@@ -1,0 +1,204 @@
+"""Property tests: random valid messages round trip exactly; random and mutated bytes only ever
+raise ProtocolError (or, where a mutation keeps the message valid, decode to a valid message)."""
+import os
+import struct
+
+import msgpack
+import numpy as np
+import zstandard
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from selfdreamer.protocol import (Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult,
+                                  PolicyWeights, ProtocolError, decode, encode)
+from selfdreamer.protocol import codec
+from selfdreamer.protocol.messages import kept_steps
+
+# CI budget; SELFDREAMER_FUZZ=50 multiplies it for a deep run on a quiet machine
+SCALE = int(os.environ.get("SELFDREAMER_FUZZ", "1"))
+FEW = settings(max_examples=80 * SCALE, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+MANY = settings(max_examples=300 * SCALE, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+ids = st.from_regex(r"[A-Za-z0-9][A-Za-z0-9._-]{0,20}", fullmatch=True)
+names = st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E), min_size=1, max_size=20)
+ints = st.integers(0, 2**63 - 1)
+versions = st.integers(-1, 2**63 - 1)
+f32 = dict(width=32, allow_nan=False, allow_infinity=False)
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@st.composite
+def chunks(draw):
+    period = draw(st.integers(1, 4))
+    phase = draw(st.integers(0, period - 1))
+    first_step = phase + period * draw(st.integers(0, 30))
+    T = draw(st.integers(1, 16))
+    A, H, W = draw(st.integers(1, 3)), draw(st.integers(1, 6)), draw(st.integers(1, 6))
+    kept = kept_steps(first_step, T, period, phase)
+    count = draw(st.integers(1, 5))
+    return EpisodeChunk(
+        run_id=draw(ids), edge_id=draw(ids), episode_id=draw(ids),
+        chunk_index=draw(st.integers(0, count - 1)), chunk_count=count,
+        policy_version=draw(versions), task=draw(ids), period=period, phase=phase,
+        first_step=first_step, episode_steps=first_step + T + draw(st.integers(0, 500)),
+        eval=draw(st.booleans()),
+        actions=draw(hnp.arrays(np.float32, (T, A), elements=st.floats(-1, 1, **f32))),
+        rewards=draw(hnp.arrays(np.float32, (T,), elements=st.floats(**f32))),
+        discounts=draw(hnp.arrays(np.float32, (T,), elements=st.floats(0, 1, **f32))),
+        kept_index=kept,
+        frames=draw(hnp.arrays(np.uint8, (len(kept), H, W, 3))))
+
+
+@st.composite
+def weights(draw):
+    dtype = draw(st.sampled_from(["float16", "float32"]))
+    shapes = st.lists(st.integers(0, 4), max_size=3).map(tuple)
+    tensors = draw(st.dictionaries(names, hnp.arrays(dtype, shapes, elements=st.floats(
+        -100, 100, width=16 if dtype == "float16" else 32)), max_size=4))
+    return PolicyWeights(draw(ids), draw(ints), draw(names), dtype, draw(ints), draw(ints), tensors)
+
+
+rows = st.lists(st.tuples(ints, st.floats(allow_nan=False, allow_infinity=False), versions,
+                          st.integers(0, 1)).map(list), max_size=5)
+float_maps = st.dictionaries(names, any_float, max_size=5)
+finite = st.floats(allow_nan=False, allow_infinity=False)
+messages = st.one_of(
+    chunks(), weights(),
+    st.builds(Ack, ids, ids, st.integers(0, 99_999), st.sampled_from(["stored", "duplicate", "rejected"]),
+              st.text(max_size=40)),
+    st.builds(EdgeStats, ids, ids, finite, float_maps, rows),
+    st.builds(CloudStats, ids, finite, float_maps, float_maps, st.lists(ids, max_size=4)),
+    st.builds(EvalRequest, ids, ints, versions, ints, st.integers(1, 1000)),
+    st.builds(EvalResult, ids, ids, ints, versions, ints,
+              hnp.arrays(np.float32, st.integers(1, 5), elements=st.floats(**f32))),
+)
+
+
+def decodes_or_refuses(data: bytes):
+    """The property under attack: ProtocolError, or a message that is itself valid."""
+    try:
+        msg = decode(data)
+    except ProtocolError:
+        return None
+    encode(msg)   # a message decode accepted must be one encode accepts
+    return msg
+
+
+@FEW
+@given(messages)
+def test_random_valid_messages_round_trip_exactly(msg):
+    data = encode(msg)
+    back = decode(data, expect=type(msg))
+    assert back == msg
+    assert encode(back) == data
+
+
+@MANY
+@given(st.binary(max_size=400))
+def test_random_bytes_raise_protocol_error(data):
+    try:
+        decode(data)
+    except ProtocolError:
+        return
+    raise AssertionError("random bytes decoded")
+
+
+@MANY
+@given(st.integers(1, 7), st.binary(max_size=300))
+def test_random_bytes_behind_a_valid_looking_envelope_raise_protocol_error(kind, junk):
+    # a correct magic/version/crc gets random bytes past the checksum to zstd and msgpack
+    assert decodes_or_refuses(codec.pack_envelope(kind, codec.FLAG_ZSTD, len(junk) + 8, 4, junk)) is None
+    frame = zstandard.ZstdCompressor(level=1).compress(junk)
+    assert decodes_or_refuses(codec.pack_envelope(kind, codec.FLAG_ZSTD, len(junk), min(len(junk), 16) or 1,
+                                                  frame)) is None
+
+
+mutations = st.one_of(
+    st.tuples(st.just("flip"), st.integers(0, 10**6), st.integers(0, 7)),
+    st.tuples(st.just("truncate"), st.integers(0, 10**6), st.just(0)),
+    st.tuples(st.just("insert"), st.integers(0, 10**6), st.binary(min_size=1, max_size=8)),
+    st.tuples(st.just("delete"), st.integers(0, 10**6), st.integers(1, 8)),
+)
+
+
+def mutate(data: bytes, mutation) -> bytes:
+    op, where, arg = mutation
+    if not data:
+        return arg if op == "insert" else data
+    where %= len(data) + (op == "insert")
+    if op == "flip":
+        return data[:where] + bytes([data[where] ^ (1 << arg)]) + data[where + 1:]
+    if op == "truncate":
+        return data[:where]
+    if op == "insert":
+        return data[:where] + arg + data[where:]
+    return data[:where] + data[where + arg:]
+
+
+@MANY
+@given(messages, st.lists(mutations, min_size=1, max_size=3))
+def test_mutated_encodings_raise_protocol_error(msg, edits):
+    original = data = encode(msg)
+    for edit in edits:
+        data = mutate(data, edit)
+    if data == original:          # e.g. the same bit flipped twice
+        return
+    try:
+        decode(data)
+    except ProtocolError:
+        return
+    # crc32 detects every 1-3 edits of this size; passing would be a 2**-32 coincidence
+    raise AssertionError(f"mutated bytes decoded: {edits}")
+
+
+@MANY
+@given(messages, st.lists(mutations, min_size=1, max_size=3), st.booleans())
+def test_mutated_bodies_with_valid_checksum_only_raise_protocol_error(msg, edits, keep_header_len):
+    # Mutate the decompressed body and re-wrap it correctly: the deep checks must hold on their own.
+    data = encode(msg)
+    _, _, kind, _, _, _, header_len, _ = struct.unpack_from("<4sHBBIIII", data)
+    body = zstandard.ZstdDecompressor().decompress(data[24:])
+    for edit in edits:
+        body = mutate(body, edit)
+    if not keep_header_len:
+        header_len = max(1, header_len + edits[0][1] % 9 - 4)
+    payload = zstandard.ZstdCompressor(level=1).compress(body)
+    decodes_or_refuses(codec.pack_envelope(kind, codec.FLAG_ZSTD, len(body), header_len, payload))
+
+
+@MANY
+@given(messages, st.lists(mutations, min_size=1, max_size=3))
+def test_mutated_zstd_frames_with_valid_checksum_only_raise_protocol_error(msg, edits):
+    # Corrupt the compressed payload itself and fix the crc: zstd's own parser is under attack.
+    data = encode(msg)
+    _, _, kind, _, _, body_len, header_len, _ = struct.unpack_from("<4sHBBIIII", data)
+    payload = data[24:]
+    for edit in edits:
+        payload = mutate(payload, edit)
+    decodes_or_refuses(codec.pack_envelope(kind, codec.FLAG_ZSTD, body_len, header_len, payload))
+
+
+garbage = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | any_float | st.text(max_size=8)
+    | st.binary(max_size=8),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
+    max_leaves=8)
+
+
+@MANY
+@given(messages, st.data())
+def test_header_fields_replaced_by_garbage_only_raise_protocol_error(msg, data):
+    # Keep the arrays, replace one header value (a scalar, a descriptor or a descriptor's part)
+    header, arrays = codec._header(type(msg), msg.__dict__)
+    name = data.draw(st.sampled_from(sorted(header)))
+    if isinstance(header[name], dict) and header[name] and data.draw(st.booleans()):
+        key = data.draw(st.sampled_from(sorted(header[name])))
+        header[name][key] = data.draw(garbage)
+    else:
+        header[name] = data.draw(garbage)
+    head = msgpack.packb(header, use_bin_type=True)
+    body = head + bytes(-len(head) % 8) + b"".join(a.tobytes() + bytes(-a.nbytes % 8) for a in arrays)
+    payload = zstandard.ZstdCompressor(level=1).compress(body)
+    decodes_or_refuses(codec.pack_envelope(codec.KINDS[type(msg)], codec.FLAG_ZSTD, len(body), len(head),
+                                           payload))
