@@ -1,0 +1,113 @@
+# The SelfDreamer stack: one cloud learner (with the Zenoh router inside), N edges, a live dashboard.
+#
+#   In containers:       docker compose -f deploy/compose.yaml up --build
+#   As local processes:  selfdreamer-launch deploy/compose.yaml [--scale edge=N] [--logdir DIR]
+#                        (or `bash deploy/run.sh`, which also sets up the virtual environment)
+#
+# Both read this file. Knobs are environment variables with the defaults written below, e.g.
+#   SD_EDGES=4 SD_TASK=reacher_easy SD_PRESET=small docker compose -f deploy/compose.yaml up
+# In Docker the services reach each other by service name (`cloud`) and listen on all interfaces
+# of their container, whose ports are published on the host's loopback (SD_PUBLISH_HOST=0.0.0.0
+# opens them to other machines). The launcher takes `x-selfdreamer.local-env` instead, so that on
+# one host everything talks over 127.0.0.1 and nothing listens beyond loopback
+# (SD_BIND_HOST=0.0.0.0 opens the cloud's router and the dashboard to other machines).
+name: selfdreamer
+
+x-selfdreamer:                    # read by selfdreamer-launch only (Docker ignores x- keys)
+  run: ${SD_RUN:-default}
+  endpoint: tcp/${SD_CLOUD_HOST:-cloud}:${SD_ZENOH_PORT:-7447}   # where the launcher reads stats
+  dashboard: http://127.0.0.1:${SD_DASHBOARD_PORT:-8080}/
+  local-env:
+    SD_CLOUD_HOST: 127.0.0.1
+    SD_BIND_HOST: 127.0.0.1
+    SD_OUTBOX: /logdir/outbox
+
+x-stack: &stack                   # what every service shares: one image, its environment, the logdir
+  image: selfdreamer:latest
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+  environment:
+    MUJOCO_GL: egl
+    PYTHONUNBUFFERED: "1"
+  volumes:
+    - ${SD_LOGDIR:-../runs/compose}:/logdir
+  init: true                      # a real PID 1 that forwards SIGTERM and reaps the cloud's workers
+
+services:
+  cloud:
+    <<: *stack
+    command:
+      - selfdreamer-cloud
+      - --preset
+      - ${SD_PRESET:-small}
+      - --run-id
+      - ${SD_RUN:-default}
+      - --set
+      - env.task=${SD_TASK:-cartpole_balance}   # the cloud refuses chunks of any other task
+      - --listen
+      - tcp/${SD_BIND_HOST:-0.0.0.0}:${SD_ZENOH_PORT:-7447}
+      - --workers
+      - ${SD_WORKERS:-2}
+      - --logdir
+      - /logdir/cloud
+    ports:                        # published on the host's loopback unless SD_PUBLISH_HOST=0.0.0.0
+      - ${SD_PUBLISH_HOST:-127.0.0.1}:${SD_ZENOH_PORT:-7447}:${SD_ZENOH_PORT:-7447}   # edges connect here
+    healthcheck:                  # healthy = the cloud's liveliness token is visible on its router
+      test: ["CMD", "selfdreamer-launch", "probe", "tcp/127.0.0.1:${SD_ZENOH_PORT:-7447}",
+             "--run", "${SD_RUN:-default}", "--alive", "cloud", "--timeout", "3"]
+      interval: 10s
+      timeout: 8s
+      retries: 3
+      start_period: 300s          # first start imports torch and builds the model
+      start_interval: 1s
+    restart: on-failure:3
+    stop_grace_period: 20s        # time to finish a checkpoint
+
+  edge:
+    <<: *stack
+    command:
+      - selfdreamer-edge
+      - --server
+      - tcp/${SD_CLOUD_HOST:-cloud}:${SD_ZENOH_PORT:-7447}
+      - --preset                  # the same model as the cloud's, or weights are refused
+      - ${SD_PRESET:-small}
+      - --run-id
+      - ${SD_RUN:-default}
+      - --task
+      - ${SD_TASK:-cartpole_balance}
+      - --mask-period
+      - ${SD_MASK_PERIOD:-2}
+      - --edge-id
+      - ${SD_INSTANCE:-}          # the launcher's edge-1, edge-2, ...; in Docker empty = from the host name
+      - --seed                    # replicas must not replay each other's episodes; Docker has no
+      - ${SD_REPLICA:-0}          # replica index, so there every replica gets 0 (see the README)
+      - --outbox                  # per replica: the container's own /tmp in Docker, the logdir locally
+      - ${SD_OUTBOX:-/tmp/selfdreamer-outbox}/${SD_INSTANCE:-edge}
+    deploy:
+      replicas: ${SD_EDGES:-2}
+    depends_on:
+      cloud:
+        condition: service_healthy
+    restart: on-failure:5
+    stop_grace_period: 10s
+
+  dashboard:
+    <<: *stack
+    command:
+      - python
+      - -m
+      - selfdreamer.deploy.dashboard
+      - --connect
+      - tcp/${SD_CLOUD_HOST:-cloud}:${SD_ZENOH_PORT:-7447}
+      - --run
+      - ${SD_RUN:-default}
+      - --http
+      - ${SD_BIND_HOST:-0.0.0.0}:${SD_DASHBOARD_PORT:-8080}
+    ports:
+      - ${SD_PUBLISH_HOST:-127.0.0.1}:${SD_DASHBOARD_PORT:-8080}:${SD_DASHBOARD_PORT:-8080}
+    depends_on:
+      cloud:
+        condition: service_started   # it serves at once and connects when the router is up
+    restart: on-failure:3
+    stop_grace_period: 5s

@@ -1,0 +1,241 @@
+"""What the dashboard knows about a run: time series built from EdgeStats / CloudStats / liveliness.
+
+    state = RunState("default")
+    state.on_edge(edge_stats)          # an EdgeStats message (counters are cumulative)
+    state.on_cloud(cloud_stats)        # a CloudStats message
+    state.on_alive("edge-1", True)
+    state.snapshot()                   # JSON-ready dict served at /api/state
+
+The x axis of every time series is the dashboard's own clock (seconds since its first message), so
+edges whose clocks disagree still line up; rates use the sender's `time` field, which measures the
+interval between two of its own reports. Series are bounded: past `max_points` every other older
+point is dropped, so a long run keeps its whole shape at half the resolution. Thread-safe: the
+transport's threads feed it while the HTTP threads read it. The launcher's progress line and the
+end-of-run report read the same numbers.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+# EdgeStats counters drawn as cumulative series (and as rates). Missing ones are skipped.
+EDGE_BYTES = ("raw_bytes", "masked_bytes", "wire_bytes", "weights_bytes")
+EDGE_LEVELS = ("steps", "env_steps", "episodes", "policy_version", "outbox_depth")
+# Every CloudStats counter becomes a series; these rates are derived unless the cloud sends them.
+CLOUD_RATES = {"updates": "updates_per_s", "env_step": "env_steps_per_s", "env_steps": "env_steps_per_s",
+               "bytes_received": "bytes_in_per_s"}
+ENV_STEP = ("env_step", "env_steps")     # the cloud's total env steps (selfdreamer-cloud: env_step)
+
+
+class Series:
+    """[[x, y], ...] with bounded length (halving the older resolution when full)."""
+
+    def __init__(self, max_points: int):
+        self.points: list[list[float]] = []
+        self.max_points = max_points
+
+    def add(self, x: float, y: float) -> None:
+        if y is None or not math.isfinite(y):
+            return
+        self.points.append([round(x, 2), _round(y)])
+        if len(self.points) > self.max_points:
+            half = len(self.points) // 2
+            self.points = self.points[:half:2] + self.points[half:]
+
+    def last(self) -> float | None:
+        return self.points[-1][1] if self.points else None
+
+
+def _round(y: float) -> float:
+    """Six significant digits: the JSON stays small and nothing a chart can show is lost."""
+    if y == 0 or not math.isfinite(y):
+        return y
+    return float(f"{y:.6g}")
+
+
+@dataclass
+class EdgeTrack:
+    edge_id: str
+    alive: bool = False
+    last_seen: float = 0.0                  # dashboard time of the last report
+    last_sent: float | None = None          # the edge's own clock at its last report
+    counters: dict = field(default_factory=dict)
+    series: dict = field(default_factory=dict)
+    returns: dict = field(default_factory=dict)      # (env_step, return, version, eval) -> row
+
+
+@dataclass
+class CloudTrack:
+    alive: bool = False
+    last_seen: float = 0.0
+    last_sent: float | None = None
+    counters: dict = field(default_factory=dict)
+    losses: dict = field(default_factory=dict)
+    edges: list = field(default_factory=list)
+    series: dict = field(default_factory=dict)
+    train_curve: dict = field(default_factory=dict)  # (env_step, return) -> [env_step, return]
+
+
+class RunState:
+    def __init__(self, run: str, max_points: int = 600, clock=time.monotonic):
+        self.run = run
+        self.max_points = max_points
+        self.clock = clock
+        self.t0: float | None = None
+        self.edges: dict[str, EdgeTrack] = {}
+        self.cloud = CloudTrack()
+        self.alive: dict[str, bool] = {}
+        self.messages = 0
+        self.connected = False
+        self.note = "waiting for the run's statistics"
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------ inputs
+    def _now(self) -> float:
+        now = self.clock()
+        if self.t0 is None:
+            self.t0 = now
+        return now - self.t0
+
+    def _series(self, table: dict, name: str) -> Series:
+        if name not in table:
+            table[name] = Series(self.max_points)
+        return table[name]
+
+    def on_edge(self, msg) -> None:
+        with self._lock:
+            x = self._now()
+            self.messages += 1
+            e = self.edges.setdefault(msg.edge_id, EdgeTrack(msg.edge_id))
+            prev, dt = e.counters, _dt(e.last_sent, msg.time)
+            counters = {k: float(v) for k, v in msg.counters.items()}
+            for name in EDGE_BYTES:
+                if name in counters:
+                    self._series(e.series, name).add(x, counters[name])
+                    if dt and name in prev and counters[name] >= prev[name]:
+                        self._series(e.series, name.replace("_bytes", "_rate")).add(
+                            x, (counters[name] - prev[name]) / dt)
+            for name in EDGE_LEVELS:
+                if name in counters:
+                    self._series(e.series, name).add(x, counters[name])
+            if counters.get("wire_bytes", 0) > 0 and "raw_bytes" in counters:
+                self._series(e.series, "savings").add(x, counters["raw_bytes"] / counters["wire_bytes"])
+            sk = "env_steps" if "env_steps" in counters else "steps"     # simulator steps when reported
+            if dt and sk in counters and sk in prev and counters[sk] >= prev[sk]:
+                self._series(e.series, "steps_per_s").add(x, (counters[sk] - prev[sk]) / dt)
+            for row in msg.returns:
+                step, ret, version, is_eval = (float(v) for v in row)
+                e.returns[(step, ret, version, is_eval)] = [step, _round(ret), version, is_eval]
+            e.counters, e.last_sent, e.last_seen = counters, msg.time, x
+            e.alive = True                  # a report is a sign of life, whatever liveliness said last
+            self.note = ""
+
+    def on_cloud(self, msg) -> None:
+        with self._lock:
+            x = self._now()
+            self.messages += 1
+            c = self.cloud
+            prev, dt = c.counters, _dt(c.last_sent, msg.time)
+            counters = {k: float(v) for k, v in msg.counters.items()}
+            for name, value in counters.items():
+                self._series(c.series, name).add(x, value)
+                rate = CLOUD_RATES.get(name)
+                if rate and rate not in counters and dt and name in prev and value >= prev[name]:
+                    self._series(c.series, rate).add(x, (value - prev[name]) / dt)
+            step = _first(counters, ENV_STEP)
+            if step is not None and counters.get("train_return") is not None:
+                # the mean return of the episodes that arrived since the last report, at the total step
+                c.train_curve[(step, counters["train_return"])] = [step, _round(counters["train_return"])]
+            for name, value in msg.losses.items():
+                self._series(c.series, f"loss/{name}").add(x, float(value))
+            c.counters, c.losses, c.edges = counters, {k: float(v) for k, v in msg.losses.items()}, list(msg.edges)
+            c.last_sent, c.last_seen, c.alive = msg.time, x, True
+            self.note = ""
+
+    def on_alive(self, who: str, alive: bool) -> None:
+        with self._lock:
+            self._now()
+            self.alive[who] = alive
+            if who == "cloud":
+                self.cloud.alive = alive
+            elif who in self.edges:
+                self.edges[who].alive = alive
+            elif alive and not who.startswith(("dashboard", "launch")):
+                self.edges[who] = EdgeTrack(who, alive=True)
+
+    def set_connected(self, connected: bool, note: str = "") -> None:
+        with self._lock:
+            self.connected, self.note = connected, note
+
+    # ------------------------------------------------------------------------------ outputs
+    def summary(self) -> dict:
+        """The headline numbers (progress line, tiles)."""
+        with self._lock:
+            return self._summary()
+
+    def _summary(self) -> dict:
+        c = self.cloud.counters
+        raw = sum(e.counters.get("raw_bytes", 0.0) for e in self.edges.values())
+        wire = sum(e.counters.get("wire_bytes", 0.0) for e in self.edges.values())
+        down = sum(e.counters.get("weights_bytes", 0.0) for e in self.edges.values())
+        steps = sum(e.counters.get("env_steps", e.counters.get("steps", 0.0)) for e in self.edges.values())
+        train, evals = [], []
+        for e in self.edges.values():
+            for row in e.returns.values():
+                (evals if row[3] else train).append(row)
+        train.sort()
+        evals.sort()
+        version = c.get("policy_version")
+        lags = [version - e.counters["policy_version"] for e in self.edges.values()
+                if version is not None and "policy_version" in e.counters]
+        return {
+            "env_steps": _first(c, ENV_STEP) if _first(c, ENV_STEP) is not None else steps,
+            "edge_steps": steps, "lag_updates": c.get("policy_lag_updates_max"),
+            "updates": c.get("updates"), "updates_per_s": self._last_cloud("updates_per_s"),
+            "policy_version": version, "max_lag": max(lags) if lags else None,
+            "replay": _first(c, ("replay_steps", "replay_size", "replay_frames")),
+            "raw_bytes": raw, "wire_bytes": wire, "weights_bytes": down,
+            "savings": raw / wire if wire else None,
+            "train_return": (max(self.cloud.train_curve.values())[1] if self.cloud.train_curve
+                             else train[-1][1] if train else None),
+            "eval_return": evals[-1][1] if evals else None,
+            "edges_alive": sum(1 for e in self.edges.values() if e.alive),
+            "edges_known": len(self.edges), "cloud_alive": self.cloud.alive,
+        }
+
+    def _last_cloud(self, name: str) -> float | None:
+        s = self.cloud.series.get(name)
+        return s.last() if s else None
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            now = (self.clock() - self.t0) if self.t0 is not None else 0.0
+            return {
+                "run": self.run, "now": round(now, 2), "messages": self.messages,
+                "connected": self.connected, "note": self.note, "summary": self._summary(),
+                "alive": dict(self.alive),
+                "cloud": {"alive": self.cloud.alive, "last_seen": self.cloud.last_seen,
+                          "counters": self.cloud.counters, "losses": self.cloud.losses,
+                          "edges": self.cloud.edges, "train_curve": sorted(self.cloud.train_curve.values()),
+                          "series": {k: s.points for k, s in self.cloud.series.items()}},
+                "edges": {eid: {"alive": e.alive, "last_seen": e.last_seen, "counters": e.counters,
+                                "series": {k: s.points for k, s in e.series.items()},
+                                "returns": sorted(e.returns.values())}
+                          for eid, e in sorted(self.edges.items())},
+            }
+
+
+def _dt(before: float | None, now: float) -> float | None:
+    if before is None:
+        return None
+    dt = now - before
+    return dt if dt > 1e-6 else None
+
+
+def _first(table: dict, names: tuple[str, ...]):
+    for n in names:
+        if n in table:
+            return table[n]
+    return None
