@@ -11,6 +11,12 @@ import sys
 COMMANDS: dict[str, str] = {
     "bandwidth": "selfdreamer.benchmarks.bandwidth",       # uplink bytes: masking + codec vs PNG
     "render-fast": "selfdreamer.benchmarks.render_fast",   # fast renderer: speed and pixel difference
+    "learner": "selfdreamer.benchmarks.learner_step",      # learner update time per algorithm, breakdown
+    "learning-check": "selfdreamer.benchmarks.learning_check",  # single-process loop: eval return vs random
+    "e2e": "selfdreamer.benchmarks.e2e",                   # distributed vs single-process throughput
+    "ingest": "selfdreamer.benchmarks.ingest",             # cloud ingest capacity per --workers
+    "weights": "selfdreamer.benchmarks.weights",           # weights bytes per publish, publish-to-swap latency
+    "link-budget": "selfdreamer.benchmarks.link_budget",   # uplink/downlink bytes per env step vs raw
 }
 
 

@@ -23,3 +23,5 @@ class TrainConfig:
     device: str = "cpu"
     seed: int = 0
     threads: int = 0                   # torch CPU threads; 0 = torch's default
+    replay_capacity: int = 0           # steps held in memory (oldest episodes dropped; disk keeps all); 0 = all
+    eval_seed: int = 1_000_000         # every eval: a fresh env seeded this, reset eval_eps times (same episodes)

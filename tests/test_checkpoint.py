@@ -1,0 +1,107 @@
+"""Checkpoints: atomic, safe to load (weights_only), complete round trip of model/optimiser/RNG."""
+import os
+import pickle
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from selfdreamer.cloud.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from selfdreamer.common.metrics import MetricsLogger, read_metrics
+
+
+def _model_and_optimiser():
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ELU(), torch.nn.Linear(4, 2))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-5)
+    model(torch.randn(5, 3)).sum().backward()
+    opt.step()
+    return model, opt
+
+
+def test_round_trip_restores_model_optimiser_counters_and_rng(tmp_path):
+    model, opt = _model_and_optimiser()
+    gen = np.random.default_rng(7)
+    gen.random(3)
+    random.random()
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "rng": rng_state(gen),
+             "np_scalar": np.float32(2.5)}
+    meta = {"updates": 12, "env_step": 3400, "next_eval": 5000}
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, state, meta)
+    expected = (random.random(), np.random.random(), torch.rand(1).item(), gen.random())
+
+    loaded_state, loaded_meta = load_checkpoint(path)
+    assert loaded_meta == meta
+    assert (tmp_path / "checkpoint.pt.json").read_text().count("3400") == 1
+    assert loaded_state["np_scalar"] == 2.5
+    model2, opt2 = _model_and_optimiser()
+    with torch.no_grad():
+        for p in model2.parameters():
+            p.add_(1.0)
+    model2.load_state_dict(loaded_state["model"])
+    opt2.load_state_dict(loaded_state["opt"])
+    for a, b in zip(model.state_dict().values(), model2.state_dict().values()):
+        assert torch.equal(a, b)
+    assert opt2.state_dict()["state"][0]["exp_avg"].equal(opt.state_dict()["state"][0]["exp_avg"])
+    gen2 = np.random.default_rng(0)
+    set_rng_state(loaded_state["rng"], gen2)
+    assert (random.random(), np.random.random(), torch.rand(1).item(), gen2.random()) == expected
+
+
+def test_missing_checkpoint_is_none_and_numpy_arrays_are_refused(tmp_path):
+    assert load_checkpoint(tmp_path / "nope.pt") is None
+    with pytest.raises(TypeError, match=r"state.a.b.*numpy array"):
+        save_checkpoint(tmp_path / "c.pt", {"a": {"b": np.zeros(3)}}, {})
+    with pytest.raises(TypeError):
+        save_checkpoint(tmp_path / "c.pt", {"a": 1}, {"not json": object()})
+    assert not (tmp_path / "c.pt").exists()
+
+
+def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"w": torch.ones(2)}, {"updates": 1})
+
+    def boom(src, dst):
+        raise OSError("disk full")
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"w": torch.zeros(2)}, {"updates": 2})
+    monkeypatch.undo()
+    state, meta = load_checkpoint(path)
+    assert meta == {"updates": 1} and torch.equal(state["w"], torch.ones(2))
+    assert sorted(os.listdir(tmp_path)) == ["checkpoint.pt", "checkpoint.pt.json"]
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned",))
+
+
+def test_loading_refuses_arbitrary_pickles(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    with open(path, "wb") as fh:
+        pickle.dump({"state": _Evil(), "meta": {}}, fh, protocol=2)
+    with pytest.raises(pickle.UnpicklingError):
+        load_checkpoint(path)
+
+
+def test_metrics_logger_writes_json_lines_and_tensorboard(tmp_path):
+    with MetricsLogger(tmp_path) as log:
+        log.write({"env_step": 10, "updates": 2, "loss/kl": np.float32(1.5), "eval_return": float("nan")})
+        log.write({"env_step": 20, "updates": torch.tensor(4), "note": "ok", "flag": True})
+    rows = list(read_metrics(tmp_path / "metrics.jsonl"))
+    assert [r["env_step"] for r in rows] == [10, 20]
+    assert rows[0]["loss/kl"] == 1.5 and rows[0]["eval_return"] is None and rows[1]["updates"] == 4
+    assert all("time" in r for r in rows)
+    events = [f for _, _, fs in os.walk(tmp_path / "tb") for f in fs if "tfevents" in f]
+    assert events
+    with open(tmp_path / "metrics.jsonl", "a") as fh:
+        fh.write('{"torn":')                      # a crash mid-line
+    assert len(list(read_metrics(tmp_path / "metrics.jsonl"))) == 2
+    with MetricsLogger(tmp_path, tensorboard=False) as log:  # appends on resume
+        with pytest.raises(TypeError):
+            log.write({"bad": object()})
+        log.write({"env_step": 30})
+    assert [r["env_step"] for r in read_metrics(tmp_path / "metrics.jsonl")] == [10, 20, 30]
