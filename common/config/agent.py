@@ -19,9 +19,10 @@ class ProtoConfig:                     # DreamerPro's SwAV-style prototypes (ref
 
 @dataclass(frozen=True)
 class ActConfig:                       # SelfDreamer's action-transition dual prototypes (Eqs. 3-6)
-    num_prototypes: int = 16           # k
-    scale_action: float = 1.0          # weight of -J_A
-    scale_transition: float = 1.0      # weight of -J_T
+    num_prototypes: int = 16           # k (the paper does not give it; see cloud/losses/README.md)
+    scale_action: float = 1.0          # weight of -J_A (its sums taken as means)
+    scale_transition: float = 1.0      # weight of -J_T (its sums taken as means)
+    lr: float = 0.0                    # Adam lr of both prototype sets; 0 = optim.model_lr
 
 
 @dataclass(frozen=True)
@@ -66,8 +67,7 @@ class BehaviorConfig:
     lam: float = 0.95
     actor_ent: float = 1e-4
     slow_target_update: int = 100
-    entropy_samples: int = 100
-    mode_samples: int = 100
+    entropy_samples: int = 100         # (the eval mode's sample count is model.actor.mode_samples)
 
 
 @dataclass(frozen=True)

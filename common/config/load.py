@@ -137,9 +137,18 @@ def load_config(preset: str = "paper", file: str | os.PathLike | None = None,
             raise ConfigError(f"override {item!r}: expected section.key=value")
         key, raw = item.split("=", 1)
         tree = _set_path(tree, key.strip(), raw)
+    tree = _derived_defaults(tree)
     cfg = config_from_dict(tree)
     validate(cfg)
     return cfg
+
+
+def _derived_defaults(tree: dict) -> dict:
+    """Values that follow from others unless given explicitly: TPC's posterior sees only the
+    image embedding (reference section 7), so `agent.algo=tpc` alone selects `rssm.posterior=embed`."""
+    if tree.get("agent", {}).get("algo") == "tpc" and "posterior" not in tree.get("model", {}).get("rssm", {}):
+        tree = _set_path(tree, "model.rssm.posterior", "embed")
+    return tree
 
 
 def replace_path(cfg: Config, path: str, value: Any) -> Config:

@@ -7,6 +7,7 @@ class EncoderConfig:
     depth: int = 48                    # channels 48, 96, 192, 384
     kernels: tuple[int, ...] = (4, 4, 4, 4)
     act: str = "elu"
+    image_size: int = 64               # input side in pixels; must equal env.image_size
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,9 @@ class RSSMConfig:
     stoch: int = 32
     min_std: float = 0.1
     act: str = "elu"
+    # "full": q(s_t | h_t, e_t) as in Dreamer/DreamerPro; "embed": TPC's q(s_t | e_t) with the prior's
+    # (stop-gradient) std (reference section 7). Use "embed" exactly when agent.algo == "tpc".
+    posterior: str = "full"
 
 
 @dataclass(frozen=True)
@@ -40,6 +44,7 @@ class ActorConfig:
     min_std: float = 0.1
     init_std: float = 0.0              # added to the pre-softplus std
     mean_scale: float = 5.0            # mean = scale * tanh(mu / scale)
+    mode_samples: int = 100            # eval action = the most likely of this many samples
 
 
 @dataclass(frozen=True)

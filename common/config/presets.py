@@ -16,9 +16,16 @@ PRESETS: dict[str, dict] = {
             "critic": {"layers": 2, "units": 200},
             "actor": {"layers": 2, "units": 200},
         },
-        "agent": {"proto": {"num_prototypes": 256, "freeze_iters": 500}},
-        "train": {"batch": 16, "length": 32, "steps": 100_000, "prefill": 2000, "pretrain": 20,
-                  "eval_every": 5000, "eval_eps": 3, "log_every": 1000, "checkpoint_every": 200},
+        # ACT prototypes move ~lr/|c| rad per update: 1e-3 lets them settle within a ~5k-update run.
+        # 20 entropy samples instead of 100 saves ~10% of a CPU update (the entropy bonus is 1e-4).
+        "agent": {"proto": {"num_prototypes": 256, "freeze_iters": 500},
+                  "act": {"lr": 1e-3},
+                  "behavior": {"entropy_samples": 20}},
+        # About an hour on an idle 2-core CPU (~0.6 s per update at 16 x 32 with two views):
+        # the reference's ratio (1 update per 5 policy steps), prefill and pretrain; 5 eval episodes.
+        "train": {"batch": 16, "length": 32, "steps": 50_000, "prefill": 5000, "pretrain": 100,
+                  "train_every": 5, "eval_every": 5000, "eval_eps": 5, "log_every": 1000,
+                  "checkpoint_every": 500},
     },
     "debug": {
         "model": {
@@ -27,12 +34,11 @@ PRESETS: dict[str, dict] = {
             "rssm": {"deter": 16, "hidden": 16, "stoch": 4},
             "reward": {"layers": 1, "units": 16},
             "critic": {"layers": 1, "units": 16},
-            "actor": {"layers": 1, "units": 16},
+            "actor": {"layers": 1, "units": 16, "mode_samples": 4},
         },
         "agent": {"proto": {"num_prototypes": 8, "dim": 8, "freeze_iters": 2},
                   "act": {"num_prototypes": 4},
-                  "behavior": {"horizon": 4, "slow_target_update": 2, "entropy_samples": 4,
-                               "mode_samples": 4}},
+                  "behavior": {"horizon": 4, "slow_target_update": 2, "entropy_samples": 4}},
         "train": {"batch": 2, "length": 8, "steps": 2000, "prefill": 100, "pretrain": 1,
                   "eval_every": 1000, "eval_eps": 1, "log_every": 100, "checkpoint_every": 5},
         "env": {"time_limit": 100},

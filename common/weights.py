@@ -1,0 +1,88 @@
+"""Export and import of the edge's policy parameters, guarded by an architecture fingerprint.
+
+The fingerprint hashes what fixes the edge's computation graph: the encoder, RSSM and actor
+sections of the model config (less `actor.mode_samples`, a sampling budget, not architecture),
+the action dimension, and the names and shapes of the exported parameters. A learner and an
+edge built from different configs get different fingerprints, and import refuses the weights
+with WeightsMismatch before touching a single parameter.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+
+import numpy as np
+import torch
+
+from .config.model import ModelConfig
+from .policy import Policy
+
+FORMAT = "selfdreamer-policy-v1"
+DTYPES = ("float16", "float32")
+
+
+class WeightsMismatch(ValueError):
+    """Policy weights that do not fit this policy (fingerprint, names, shapes, dtype or values)."""
+
+
+def _architecture(model_cfg: ModelConfig, action_dim: int) -> dict:
+    actor = dataclasses.asdict(model_cfg.actor)
+    actor.pop("mode_samples")
+    return {"format": FORMAT, "action_dim": int(action_dim),
+            "encoder": dataclasses.asdict(model_cfg.encoder),
+            "rssm": dataclasses.asdict(model_cfg.rssm), "actor": actor}
+
+
+@functools.lru_cache(maxsize=64)
+def fingerprint(model_cfg: ModelConfig, action_dim: int) -> str:
+    with torch.device("meta"):          # shapes only: no memory, no random init
+        policy = Policy(model_cfg, action_dim)
+    params = [[name, list(p.shape)] for name, p in policy.edge_tensors().items()]
+    text = json.dumps({"arch": _architecture(model_cfg, action_dim), "params": params},
+                      sort_keys=True, default=list)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def policy_fingerprint(policy: Policy) -> str:
+    return fingerprint(policy.model_cfg, policy.action_dim)
+
+
+def export_policy(policy: Policy, dtype: str = "float16") -> dict[str, np.ndarray]:
+    """name -> numpy array of `dtype`, for exactly the parameters policy_step reads."""
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype: expected one of {DTYPES}, got {dtype!r}")
+    with torch.no_grad():
+        return {name: p.detach().float().cpu().numpy().astype(dtype)
+                for name, p in policy.edge_tensors().items()}
+
+
+def import_policy(policy: Policy, tensors: dict, fingerprint_: str) -> None:
+    """Load exported tensors into `policy`, or raise WeightsMismatch (and change nothing)."""
+    expected = policy_fingerprint(policy)
+    if fingerprint_ != expected:
+        raise WeightsMismatch(
+            f"policy weights fingerprint mismatch: expected {expected} (this policy: action_dim="
+            f"{policy.action_dim}, encoder depth {policy.model_cfg.encoder.depth}, rssm "
+            f"{policy.model_cfg.rssm.deter}/{policy.model_cfg.rssm.stoch}/"
+            f"{policy.model_cfg.rssm.posterior}), got {fingerprint_!r}")
+    params = policy.edge_tensors()
+    missing = sorted(set(params) - set(tensors))
+    extra = sorted(set(tensors) - set(params))
+    if missing or extra:
+        raise WeightsMismatch(f"policy weights names: missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+                              f"unexpected {extra[:5]}{'...' if len(extra) > 5 else ''}")
+    arrays = {}
+    for name, p in params.items():
+        arr = np.asarray(tensors[name])
+        if tuple(arr.shape) != tuple(p.shape):
+            raise WeightsMismatch(f"policy weights {name}: expected shape {tuple(p.shape)}, got {tuple(arr.shape)}")
+        if arr.dtype.name not in DTYPES:
+            raise WeightsMismatch(f"policy weights {name}: expected float16/float32, got {arr.dtype}")
+        if not np.isfinite(arr).all():
+            raise WeightsMismatch(f"policy weights {name}: contains NaN or inf")
+        arrays[name] = arr
+    with torch.no_grad():
+        for name, p in params.items():
+            p.copy_(torch.from_numpy(np.ascontiguousarray(arrays[name])).to(p.device, p.dtype))
