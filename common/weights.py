@@ -85,4 +85,4 @@ def import_policy(policy: Policy, tensors: dict, fingerprint_: str) -> None:
         arrays[name] = arr
     with torch.no_grad():
         for name, p in params.items():
-            p.copy_(torch.from_numpy(np.ascontiguousarray(arrays[name])).to(p.device, p.dtype))
+            p.copy_(torch.from_numpy(np.array(arrays[name])).to(p.device, p.dtype))

@@ -8,16 +8,18 @@ class TransportConfig:
     listen: tuple[str, ...] = ()               # endpoints this process listens on
     connect: tuple[str, ...] = ()              # routers to connect to
     shared_memory: bool = False                # zenoh SHM; off so loopback behaves like a network
-    max_message_bytes: int = 64 << 20
-    lease_ms: int = 3000
+    max_message_bytes: int = 64 << 20          # every node drops bigger messages silently
+    lease_ms: int = 3000                       # a hung process is declared gone after about this
+    tx_queue_data: int = 16                    # zenoh tx queue batches (16 = max; helps MB messages)
+    open_timeout_s: float = 30.0               # client mode: keep retrying open() this long
 
 
 @dataclass(frozen=True)
 class EdgeConfig:
-    edge_id: str = ""                          # empty: derived from host name and pid
+    edge_id: str = ""                          # empty: edge-<hostname>
     server: str = "tcp/127.0.0.1:7447"
     episodes: int = 0                          # 0: run until stopped
-    outbox: str = ""                           # empty: <tmp>/selfdreamer-outbox-<edge_id>
+    outbox: str = ""                           # empty: <tmp>/selfdreamer-outbox-<run_id>-<edge_id>
     outbox_max_bytes: int = 512 << 20
     chunk_steps: int = 501                     # steps per chunk (an episode has 501 with the reset)
     in_flight: int = 4
@@ -25,15 +27,38 @@ class EdgeConfig:
     retry_min_s: float = 0.2
     retry_max_s: float = 10.0
     stats_every_s: float = 2.0
-    deadline_s: float = 0.0                    # with --episodes: give up after this long (0 = none)
+    deadline_s: float = 0.0                    # stop after this long (0 = none); with --episodes, fail
+    step_hz: float = 0.0                       # pace policy steps like a real device (0 = as fast as possible)
+    max_cloud_lag: int = 0                     # pause between episodes while the learner owes more updates (0 = off)
 
 
 @dataclass(frozen=True)
 class CloudConfig:
-    listen: str = "tcp/127.0.0.1:7447"
-    workers: int = 4
+    listen: str = "tcp/127.0.0.1:7447"         # the embedded router's endpoint (when connect is empty)
+    connect: tuple[str, ...] = ()              # routers to join as a client instead of embedding one
+    workers: int = 4                           # ingest worker processes (0 = threads of the learner)
     logdir: str = "runs/default"
-    train_ratio: float = 0.2                   # updates per policy step received (1 / train_every)
-    publish_every: int = 100                   # updates between weight publishes
+    train_ratio: float = 0.0                   # updates per policy step received; 0 = train_steps / train_every
+    publish_every: int = 100                   # at least this many updates between weight publishes
+    downlink_budget: float = 1.0               # per edge: weights bytes sent <= this x chunk bytes received
     weights_dtype: str = "float16"             # float16 or float32 on the wire
     stats_every_s: float = 2.0
+    max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
+    ingest_queue: int = 256                    # queries waiting for a worker; beyond that: `busy`
+    prefetch: int = 2                          # training batches prepared ahead of the learner
+    eval_timeout_s: float = 600.0              # give up collecting one evaluation's returns after this
+    checkpoint_every_s: float = 300.0          # also checkpoint on this clock (plus train.checkpoint_every)
+    deadline_s: float = 0.0                    # stop after this long (0 = run until train.steps or a signal)
+
+
+def session_kwargs(t: TransportConfig) -> dict:
+    """The TransportConfig fields a protocol.transport.SessionSpec takes (mode/endpoints apart)."""
+    return {"shared_memory": t.shared_memory, "max_message_bytes": t.max_message_bytes,
+            "lease_ms": t.lease_ms, "tx_queue_data": t.tx_queue_data, "open_timeout_s": t.open_timeout_s}
+
+
+def train_ratio(cfg) -> float:
+    """Updates per policy step: cloud.train_ratio, or the single-process schedule's ratio."""
+    if cfg.cloud.train_ratio > 0:
+        return cfg.cloud.train_ratio
+    return cfg.train.train_steps / cfg.train.train_every

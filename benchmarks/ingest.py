@@ -1,0 +1,238 @@
+"""Ingest capacity: synthetic edges flood valid chunks; chunks/s and MB/s durably stored and acked.
+
+    python -m selfdreamer.benchmarks.ingest [--workers 0 1 2 4] [--flooders 2] [--chunks 150]
+        [--in-flight 4] [--steps 501] [--repeats 3] [--train] [--json FILE]
+
+For each --workers value a fresh `selfdreamer-cloud` (debug preset, training held back by a huge
+prefill so only ingest runs, shared memory off) is started, then `--flooders` client processes.
+Each flooder pre-encodes `--chunks` distinct valid EpisodeChunks the size of a full P=2 episode
+(501 steps, 251 kept 64x64 frames; frames are a fixed background with a noisy patch, about 0.35 MB
+on the wire like cheetah_run at P=2), waits for a common start signal, then keeps `--in-flight`
+queries open, each carrying a chunk and waiting for its Ack. Only "stored" acks count, and each is
+sent after the cloud's fsync + link. Capacity = all stored chunks / (last ack - first send).
+workers 0 = the same work in two threads of the cloud process (the baseline). With --train the
+learner trains at the same time (debug preset, 1 update per policy step, so it is never short of
+budget) and the table adds its updates/s during the flood: what --workers is for is keeping
+ingest off the learner's interpreter.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+
+def synthetic_chunks(run: str, edge: str, n: int, steps: int, period: int, seed: int):
+    from selfdreamer.protocol import EpisodeChunk, encode
+    rng = np.random.default_rng(seed)
+    kept = np.arange(0, steps, period, dtype=np.int32)
+    yy, xx = np.mgrid[0:64, 0:64]
+    base = np.stack([yy * 4, xx * 4, (yy + xx) * 2], -1).astype(np.uint8)
+    out = []
+    for i in range(n):
+        frames = np.repeat(base[None], len(kept), 0)
+        frames[:, 20:42, 20:42] = rng.integers(0, 256, (len(kept), 22, 22, 3), dtype=np.uint8)
+        chunk = EpisodeChunk(run_id=run, edge_id=edge, episode_id=f"{edge}-{i:08d}", chunk_index=0, chunk_count=1,
+                             policy_version=-1, task="cheetah_run", period=period, phase=0, first_step=0,
+                             episode_steps=steps, eval=False,
+                             actions=rng.uniform(-1, 1, (steps, 6)).astype(np.float32),
+                             rewards=rng.random(steps, dtype=np.float32), discounts=np.ones(steps, np.float32),
+                             kept_index=kept, frames=frames)
+        out.append(encode(chunk))
+    return out
+
+
+def flood(args) -> int:
+    from selfdreamer.edge.uplink import interpret
+    from selfdreamer.protocol import keys
+    from selfdreamer.protocol.transport import SessionSpec, Transport
+
+    blobs = synthetic_chunks(args.run, args.edge_id, args.chunks + args.warmup, args.steps, 2,
+                             int.from_bytes(args.edge_id.encode(), "little") % 2**31)
+    warm, blobs = blobs[args.chunks:], blobs[:args.chunks]
+    todo = list(range(len(blobs)))
+    lock = threading.Lock()
+    stats = {"stored": 0, "bytes": 0, "busy": 0, "other": 0, "latency": [], "first": None, "last": None}
+    with Transport.open(SessionSpec(mode="peer", connect=(args.connect,))) as net:
+        q = net.querier(keys.ingest(args.run, args.edge_id), timeout=30)
+        end = time.monotonic() + 30
+        while not q.matching() and time.monotonic() < end:
+            time.sleep(0.05)
+        for blob in warm:                                  # untimed: lets a training cloud build its learner
+            q.get(blob)
+        open(args.out + ".ready", "w").close()
+        while not os.path.exists(args.go):
+            time.sleep(0.01)
+
+        stop_at = time.monotonic() + args.deadline
+
+        def worker():
+            while time.monotonic() < stop_at:
+                with lock:
+                    if not todo:
+                        return
+                    i = todo.pop(0)
+                t0 = time.time()
+                with lock:
+                    stats["first"] = t0 if stats["first"] is None else min(stats["first"], t0)
+                verdict, reason = interpret(q.get(blobs[i]), f"{args.edge_id}-{i:08d}", 0)
+                t1 = time.time()
+                with lock:
+                    if verdict == "acked":
+                        stats["stored"] += 1
+                        stats["bytes"] += len(blobs[i])
+                        stats["latency"].append(t1 - t0)
+                        stats["last"] = t1
+                    else:
+                        stats["busy" if reason == "busy" else "other"] += 1
+                        todo.append(i)              # retry, as an edge would
+                if verdict != "acked":
+                    time.sleep(0.05)
+        threads = [threading.Thread(target=worker) for _ in range(args.in_flight)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    with open(args.out, "w") as fh:
+        json.dump(stats, fh)
+    return 0
+
+
+def run_case(workers: int, flooders: int, chunks: int, in_flight: int, steps: int, train: bool) -> dict:
+    from selfdreamer.deploy.relay import free_port
+    folder = tempfile.mkdtemp(prefix="sd-ingest-")
+    port, run = free_port(), f"ib{workers}"
+    env = dict(os.environ, MUJOCO_GL="egl")
+    cloud_log = open(os.path.join(folder, "cloud.log"), "w")
+    cloud = subprocess.Popen([sys.executable, "-m", "selfdreamer.cloud.cli", "--workers", str(workers), "--listen",
+                              f"tcp/127.0.0.1:{port}", "--preset", "debug", "--run-id", run, "--logdir",
+                              os.path.join(folder, "cloud"), "--deadline", "600", "--set", "train.steps=1000000000", "--set", "cloud.stats_every_s=0.5",
+                              "--set", "train.threads=1",
+                              *(["--set", "train.prefill=0", "--set", "cloud.train_ratio=1.0"] if train
+                                else ["--set", "train.prefill=1000000000"])],
+                             stdout=cloud_log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    procs, outs = [], []
+    go = os.path.join(folder, "go")
+    try:
+        end = time.monotonic() + 120
+        while "cloud serving run" not in open(os.path.join(folder, "cloud.log")).read():
+            if time.monotonic() > end or cloud.poll() is not None:
+                raise RuntimeError(f"cloud did not start:\n{open(os.path.join(folder, 'cloud.log')).read()[-2000:]}")
+            time.sleep(0.2)
+        for i in range(flooders):
+            out = os.path.join(folder, f"f{i}.json")
+            outs.append(out)
+            procs.append(subprocess.Popen([sys.executable, "-m", "selfdreamer.benchmarks.ingest", "--flood",
+                                           "--connect", f"tcp/127.0.0.1:{port}", "--run", run, "--edge-id", f"f{i}",
+                                           "--chunks", str(chunks), "--in-flight", str(in_flight), "--steps",
+                                           str(steps), "--out", out, "--go", go, "--warmup", "4" if train else "0"]))
+        while not all(os.path.exists(o + ".ready") for o in outs):
+            if any(p.poll() is not None for p in procs):
+                raise RuntimeError("a flooder died while preparing")
+            time.sleep(0.1)
+        time.sleep(5.0 if train else 1.0)                 # sessions connect; a training learner gets going
+        open(go, "w").close()
+        for p in procs:
+            p.wait(600)
+        res = [json.load(open(o)) for o in outs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        if cloud.poll() is None:
+            os.kill(cloud.pid, signal.SIGTERM)
+            try:
+                cloud.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(cloud.pid, signal.SIGKILL)
+                cloud.wait()
+        cloud_log.close()
+    stored = sum(r["stored"] for r in res)
+    nbytes = sum(r["bytes"] for r in res)
+    wall = max(r["last"] for r in res) - min(r["first"] for r in res)
+    lat = [x for r in res for x in r["latency"]]
+    from selfdreamer.cloud.store import ChunkStore
+    on_disk = len(ChunkStore(os.path.join(folder, "cloud", "store")))
+    from selfdreamer.common.metrics import read_metrics
+    recs = [r for r in read_metrics(os.path.join(folder, "cloud", "metrics.jsonl")) if r.get("kind") == "stats"]
+    last = recs[-1]
+    worker_ms = 1000 * last["worker_busy_s"] / max(1, last["worker_processed"])
+    t0, t1 = min(r["first"] for r in res), max(r["last"] for r in res)
+    during = [r for r in recs if t0 <= r["time"] <= t1 + 0.5]
+    ups = ((during[-1]["updates"] - during[0]["updates"]) / (during[-1]["time"] - during[0]["time"])
+           if len(during) >= 2 and during[-1]["time"] > during[0]["time"] else None)
+    shutil.rmtree(folder, ignore_errors=True)
+    return {"workers": workers, "flooders": flooders, "in_flight": in_flight, "chunks": stored, "on_disk": on_disk,
+            "chunk_bytes": nbytes / max(1, stored), "wall_s": wall, "chunks_per_s": stored / wall,
+            "MB_per_s": nbytes / wall / 1e6, "ack_p50_ms": 1000 * float(np.median(lat)),
+            "ack_p99_ms": 1000 * float(np.percentile(lat, 99)), "busy": sum(r["busy"] for r in res),
+            "other_retries": sum(r["other"] for r in res), "decode_store_ms": worker_ms,
+            "updates_per_s_during": ups}
+
+
+def median_row(runs: list[dict]) -> dict:
+    """The run with the median chunks/s, plus every run's chunks/s."""
+    runs = sorted(runs, key=lambda r: r["chunks_per_s"])
+    row = dict(runs[len(runs) // 2])
+    row["runs_chunks_per_s"] = [round(r["chunks_per_s"], 1) for r in runs]
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", nargs="+", type=int, default=[0, 1, 2, 4])
+    ap.add_argument("--flooders", type=int, default=2)
+    ap.add_argument("--chunks", type=int, default=150, help="per flooder")
+    ap.add_argument("--in-flight", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=501)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per case; the table shows the median")
+    ap.add_argument("--train", action="store_true",
+                    help="let the learner train (debug preset, 1 update per policy step) during the flood")
+    ap.add_argument("--warmup", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--json")
+    ap.add_argument("--flood", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--connect", help=argparse.SUPPRESS)
+    ap.add_argument("--run", help=argparse.SUPPRESS)
+    ap.add_argument("--edge-id", help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    ap.add_argument("--go", help=argparse.SUPPRESS)
+    ap.add_argument("--deadline", type=float, default=300.0, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.flood:
+        return flood(args)
+    rows = []
+    for w in args.workers:                  # repeats interleave, so slow phases of a shared machine hit every case
+        rows.append([])
+    for _ in range(args.repeats):
+        for i, w in enumerate(args.workers):
+            rows[i].append(run_case(w, args.flooders, args.chunks, args.in_flight, args.steps, args.train))
+    rows = [median_row(runs) for runs in rows]
+    head = ("workers", "chunks stored", "on disk", "KB/chunk", "chunks/s", "MB/s", "ack p50 ms", "ack p99 ms",
+            "decode+store ms/chunk", "busy retries", "learner updates/s meanwhile", "chunks/s of each run")
+    print(f"{args.flooders} flooder processes x {args.in_flight} in flight, {args.chunks} chunks each; cloud = "
+          f"embedded router + ingest, {'training meanwhile' if args.train else 'no training'}; SHM off; "
+          f"{os.cpu_count()} CPUs")
+    print(" | ".join(head))
+    print(" | ".join("---" for _ in head))
+    for r in rows:
+        print(f"{r['workers']} | {r['chunks']} | {r['on_disk']} | {r['chunk_bytes'] / 1e3:.0f} | {r['chunks_per_s']:.1f} | "
+              f"{r['MB_per_s']:.1f} | {r['ack_p50_ms']:.1f} | {r['ack_p99_ms']:.1f} | {r['decode_store_ms']:.1f} | {r['busy']} | "
+              f"{'-' if r['updates_per_s_during'] is None else round(r['updates_per_s_during'], 1)} | {r['runs_chunks_per_s']}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,108 @@
+"""`selfdreamer-cloud`: the learner, with an embedded Zenoh router by default.
+
+    selfdreamer-cloud --workers 4 [--listen tcp/127.0.0.1:7447] [--connect ENDPOINT ...]
+                      [--algo selfdreamer|dreamerpro|dreamer|tpc] [--preset P] [--config FILE]
+                      [--set key=value ...] [--logdir DIR] [--device cpu|cuda] [--run-id ID]
+                      [--deadline S]
+
+Topology: without --connect this process IS the router (mode "router", listening on --listen,
+loopback by default): nothing else to install. With --connect it joins existing routers as a
+client (a router mesh across machines), retrying while none answers. Edges are peers without a
+listener that connect to the router (`selfdreamer-edge --server`).
+
+Restarting with the same --logdir resumes the run: the replay is rebuilt from <logdir>/store and the
+learner from <logdir>/checkpoint.pt. SIGTERM/SIGINT stop it cleanly (final checkpoint, session
+closed). Exit status 0 on a clean stop, 2 for a usage or config error, 1 otherwise.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from selfdreamer.common.config import ConfigError, load_config
+from selfdreamer.common.config.net import session_kwargs
+
+log = logging.getLogger("selfdreamer.cloud")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="selfdreamer-cloud", description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, help="ingest worker processes (cloud.workers; 0 = threads)")
+    ap.add_argument("--listen", help="embedded router endpoint (cloud.listen), e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--connect", nargs="+", help="join these routers as a client instead of embedding one")
+    ap.add_argument("--algo", help="agent.algo")
+    ap.add_argument("--preset", default="paper", help="config preset (edges must use the same)")
+    ap.add_argument("--config", help="YAML config file")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--logdir", help="run folder (cloud.logdir): store, checkpoint, metrics.jsonl")
+    ap.add_argument("--device", help="cpu or cuda (train.device)")
+    ap.add_argument("--run-id", help="run id (transport.run_id)")
+    ap.add_argument("--deadline", type=float, help="stop after this many seconds (cloud.deadline_s)")
+    ap.add_argument("--log-level", default="INFO")
+    return ap.parse_args(argv)
+
+
+def build_config(args):
+    over = list(args.set)
+    flag = {"cloud.workers": args.workers, "cloud.listen": args.listen, "agent.algo": args.algo,
+            "cloud.logdir": args.logdir, "train.device": args.device, "transport.run_id": args.run_id,
+            "cloud.deadline_s": args.deadline}
+    over += [f"{k}={v}" for k, v in flag.items() if v is not None]
+    if args.connect:
+        over.append("cloud.connect=" + ",".join(args.connect))
+    return load_config(args.preset, file=args.config, overrides=over)
+
+
+def session_spec(cfg):
+    from selfdreamer.protocol.transport import SessionSpec
+    if cfg.cloud.connect:
+        return SessionSpec(mode="client", connect=tuple(cfg.cloud.connect), **session_kwargs(cfg.transport))
+    # transport.listen adds endpoints (e.g. tls/... beside tcp/...); transport.connect joins a router mesh
+    return SessionSpec(mode="router", listen=(cfg.cloud.listen, *cfg.transport.listen),
+                       connect=tuple(cfg.transport.connect), **session_kwargs(cfg.transport))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = build_config(args)
+        from selfdreamer.protocol import keys
+        keys.check_id("run_id", cfg.transport.run_id)
+        if cfg.cloud.workers < 0:
+            raise ValueError(f"cloud.workers: must be >= 0, got {cfg.cloud.workers}")
+        spec = session_spec(cfg)
+    except (ConfigError, ValueError) as exc:
+        print(f"selfdreamer-cloud: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+
+    from selfdreamer.protocol.transport import Transport, TransportError
+    from .server import CloudServer
+    server = None
+    try:
+        with Transport.open(spec, stop) as net:
+            log.info("zenoh %s session: listen %s connect %s", spec.mode, list(spec.listen), list(spec.connect))
+            server = CloudServer(cfg, net, cfg.cloud.logdir, cfg.train.device, cfg.cloud.workers, stop,
+                                 deadline_s=cfg.cloud.deadline_s)
+            try:
+                return server.run()
+            finally:
+                server.close()
+    except TransportError as exc:
+        print(f"selfdreamer-cloud: {exc}", file=sys.stderr)
+        return 1 if not stop.is_set() else 0
+    except Exception as exc:
+        log.exception("cloud failed")
+        print(f"selfdreamer-cloud: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

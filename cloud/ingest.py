@@ -1,0 +1,219 @@
+"""Ingest: every chunk is validated, de-duplicated, written durably, and only then acknowledged.
+
+Two halves:
+- `ingest_one(store, rules, key_edge, raw)` is the pure work (decode, check, `ChunkStore.put`); it
+  runs in the worker processes of `workers.py`, or in threads when there are none.
+- `IngestService` is the queryable on `keys.ingest_all(run)`: it refuses what it can without
+  decoding (oversized, unknown key), hands the rest to the workers, and replies with an Ack when the
+  result comes back. The ack is sent only after the store's `put` returned (fsync + link), so an
+  acknowledged chunk survives a crash of this process.
+
+A chunk that can never be valid gets `rejected` with a reason naming the field (the edge then
+quarantines it). Overload answers the transport's `busy` error, which the edge retries.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from selfdreamer.protocol import Ack, EpisodeChunk, ProtocolError, decode, encode, keys
+
+log = logging.getLogger(__name__)
+
+# The papers write cup_catch for ball_in_cup_catch (edge/tasks.py resolves it the same way).
+_TASK_ALIASES = {"cup_": "ball_in_cup_"}
+
+
+def canonical_task(name: str) -> str:
+    for alias, full in _TASK_ALIASES.items():
+        if name.startswith(alias):
+            return full + name[len(alias):]
+    return name
+
+
+@dataclass(frozen=True)
+class Rules:
+    """What this run accepts beyond the protocol's own invariants."""
+    run_id: str
+    task: str                      # canonical DMC name; "" accepts any
+    image_size: int
+    max_bytes: int
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    status: str                    # stored | duplicate | rejected
+    reason: str = ""
+    episode_id: str = "unknown"
+    chunk_index: int = 0
+    edge_id: str = ""
+    nbytes: int = 0
+    policy_steps: int = 0          # steps that carry an action (the reset step does not)
+    reward_sum: float = 0.0
+    policy_version: int = -1
+    chunk_count: int = 0
+    eval: bool = False
+    seconds: float = 0.0           # time spent in decode + store
+
+    def ack(self, run_id: str) -> bytes:
+        return encode(Ack(run_id=run_id, episode_id=self.episode_id, chunk_index=self.chunk_index,
+                          status=self.status, reason=self.reason[:1000]))
+
+
+def check_chunk(chunk: EpisodeChunk, rules: Rules, key_edge: str) -> str:
+    """'' if acceptable, else the reason (the protocol already checked shapes and invariants)."""
+    if chunk.run_id != rules.run_id:
+        return f"EpisodeChunk.run_id: {chunk.run_id!r}, this cloud serves run {rules.run_id!r}"
+    if key_edge and chunk.edge_id != key_edge:
+        return f"EpisodeChunk.edge_id: {chunk.edge_id!r} sent on the ingest key of edge {key_edge!r}"
+    if rules.task and canonical_task(chunk.task) != rules.task:
+        return f"EpisodeChunk.task: {chunk.task!r}, this run trains {rules.task!r}"
+    want = (rules.image_size, rules.image_size, 3)
+    if tuple(chunk.frames.shape[1:]) != want:
+        return f"EpisodeChunk.frames: frame shape {tuple(chunk.frames.shape[1:])}, this run uses {want}"
+    return ""
+
+
+def ingest_one(store, rules: Rules, key_edge: str, raw: bytes) -> IngestResult:
+    t0 = time.perf_counter()
+    if len(raw) > rules.max_bytes:
+        return IngestResult("rejected", f"oversized: {len(raw)} bytes > cloud.max_chunk_bytes {rules.max_bytes}",
+                            nbytes=len(raw))
+    try:
+        chunk = decode(raw, expect=EpisodeChunk)
+    except ProtocolError as exc:
+        return IngestResult("rejected", f"undecodable: {exc}", nbytes=len(raw))
+    ids = dict(episode_id=chunk.episode_id, chunk_index=chunk.chunk_index, edge_id=chunk.edge_id,
+               nbytes=len(raw))
+    reason = check_chunk(chunk, rules, key_edge)
+    if reason:
+        return IngestResult("rejected", reason, **ids)
+    try:
+        status = store.put(chunk, raw)
+    except ValueError as exc:                       # e.g. an id too long for a file name
+        return IngestResult("rejected", f"unstorable: {exc}", **ids)
+    steps = len(chunk.rewards) - int(chunk.first_step == 0)
+    return IngestResult(status, "", policy_steps=steps, reward_sum=float(np.sum(chunk.rewards, dtype=np.float64)),
+                        policy_version=chunk.policy_version, chunk_count=chunk.chunk_count,
+                        eval=bool(chunk.eval), seconds=time.perf_counter() - t0, **ids)
+
+
+@dataclass
+class IngestCounters:
+    requests: int = 0
+    stored: int = 0
+    duplicates: int = 0
+    rejected: int = 0
+    busy: int = 0
+    bytes_received: int = 0
+    bytes_stored: int = 0
+    policy_steps: int = 0
+    reject_reasons: Counter = field(default_factory=Counter)
+
+    def as_dict(self) -> dict[str, float]:
+        return {"ingest_requests": self.requests, "chunks_stored": self.stored,
+                "chunks_duplicate": self.duplicates, "chunks_rejected": self.rejected,
+                "ingest_busy": self.busy, "bytes_received": self.bytes_received,
+                "bytes_stored": self.bytes_stored, "policy_steps_stored": self.policy_steps}
+
+
+class IngestService:
+    """The ingest queryable. `pool` has `submit(token, key_edge, raw) -> bool` and calls
+    `on_result(token, IngestResult)` from its own thread (see workers.py)."""
+
+    def __init__(self, transport, run_id: str, pool, *, queue_size: int = 256,
+                 max_bytes: int = 32 << 20, on_stored=None, pending_timeout_s: float = 120.0):
+        self.run_id, self.pool, self.max_bytes = run_id, pool, max_bytes
+        self.on_stored = on_stored or (lambda result: None)
+        self.pending_timeout_s = pending_timeout_s
+        self.counters = IngestCounters()
+        self._pending: dict[int, tuple[object, float]] = {}
+        self._tokens = itertools.count()
+        self._lock = threading.Lock()
+        self._last_log = 0.0
+        pool.on_result = self._on_result
+        self._handle = transport.serve(keys.ingest_all(run_id), self._on_request, queue_size=queue_size)
+
+    def _on_request(self, req) -> None:
+        with self._lock:
+            self.counters.requests += 1
+            self.counters.bytes_received += len(req.payload)
+        try:
+            key_edge = keys.who_of(self.run_id, req.key)
+        except ProtocolError as exc:
+            self._reply(req, IngestResult("rejected", f"key: {exc}", nbytes=len(req.payload)))
+            return
+        if len(req.payload) > self.max_bytes:       # no need to ship it to a worker
+            self._reply(req, IngestResult("rejected", f"oversized: {len(req.payload)} bytes > "
+                                          f"cloud.max_chunk_bytes {self.max_bytes}", nbytes=len(req.payload)))
+            return
+        token = next(self._tokens)
+        with self._lock:
+            self._pending[token] = (req, time.monotonic())
+        if not self.pool.submit(token, key_edge, req.payload):
+            with self._lock:
+                self._pending.pop(token, None)
+                self.counters.busy += 1
+            req.reply_error(b"busy")
+        self._expire()
+
+    def _on_result(self, token: int, result: IngestResult) -> None:
+        with self._lock:
+            entry = self._pending.pop(token, None)
+        if entry is None:
+            return                                  # expired: the edge has retried already
+        self._reply(entry[0], result)
+
+    def _reply(self, req, result: IngestResult) -> None:
+        with self._lock:
+            c = self.counters
+            if result.status == "stored":
+                c.stored += 1
+                c.bytes_stored += result.nbytes
+                c.policy_steps += result.policy_steps
+            elif result.status == "duplicate":
+                c.duplicates += 1
+            else:
+                c.rejected += 1
+                c.reject_reasons[result.reason.split(":")[0]] += 1
+        if result.status == "rejected":
+            self._log_reject(req.key, result.reason)
+        if result.status == "stored":
+            try:
+                self.on_stored(result)
+            except Exception:
+                log.exception("on_stored failed")
+        req.reply(result.ack(self.run_id))
+
+    def _log_reject(self, key: str, reason: str) -> None:
+        now = time.monotonic()                      # rate-limited: a flood of junk must not flood the log
+        if now - self._last_log > 1.0:
+            self._last_log = now
+            log.warning("rejected a chunk on %s: %s (%d rejected so far)", key, reason, self.counters.rejected)
+
+    def _expire(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            old = [t for t, (_, since) in self._pending.items() if now - since > self.pending_timeout_s]
+            reqs = [self._pending.pop(t)[0] for t in old]
+        for req in reqs:
+            req.reply_error(b"busy")
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def snapshot(self) -> dict[str, float]:
+        with self._lock:
+            out = {k: float(v) for k, v in self.counters.as_dict().items()}
+            out["ingest_pending"] = float(len(self._pending))
+        return out
+
+    def close(self) -> None:
+        self._handle.close()

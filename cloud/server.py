@@ -1,0 +1,436 @@
+"""The cloud's learner loop and the glue around it (Algorithm 1, the cloud's half).
+
+    server = CloudServer(cfg, transport, logdir, device, workers, stop)
+    server.run()          # until a signal, the deadline, or train.steps env steps are trained on
+    server.close()
+
+Threads and processes:
+- ingest (ingest.py + workers.py): validate, de-duplicate, store durably, then ack;
+- feeder thread: `Replay.sync(store)` brings new chunks from disk into the replay;
+- sampler thread (sampler.py): prepares `cloud.prefetch` padded batches ahead of the learner;
+- main thread (this loop): the rate limiter decides whether an update is owed; if so it takes a
+  batch and runs one `Learner.update`; publishes weights when due (publisher.py); checkpoints;
+  schedules the evaluation episodes run by the edges (evaluation.py); writes metrics.jsonl (its
+  fields: METRICS_FIELDS below) and publishes CloudStats.
+
+On start the replay is rebuilt from the store on disk and, if `<logdir>/checkpoint.pt` exists,
+the learner, limiter, publisher and counters resume from it, and the restored policy is published
+at once so edges continue with it.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import threading
+import time
+
+import numpy as np
+import torch
+
+from selfdreamer.common.config import save_config
+from selfdreamer.common.config.net import train_ratio
+from selfdreamer.common.metrics import MetricsLogger
+from selfdreamer.common.weights import fingerprint
+from selfdreamer.protocol import CloudStats, EdgeStats, ProtocolError, decode, encode, keys
+
+from .agent import Learner
+from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .evaluation import EvalTracker
+from .ingest import IngestService, Rules, canonical_task
+from .limiter import RateLimiter
+from .publisher import WeightsPublisher
+from .replay import Replay
+from .sampler import Sampler
+from .store import ChunkStore
+from .workers import WorkerPool
+
+log = logging.getLogger(__name__)
+
+# metrics.jsonl: one JSON object per line. Every record has `time` (UNIX s) and `kind`.
+# kind "stats" (every cloud.stats_every_s) carries the fields below, plus `loss/<name>` for each value
+# of the last Learner.update (its losses, grad norms, entropies). Counters are totals since the
+# run began (restored on resume) unless marked "window" (since the previous stats record).
+METRICS_FIELDS = {
+    "time": "UNIX time of the record (s)",
+    "kind": "'stats' or 'eval'",
+    "env_step": "env (simulator) steps received and in the replay = policy_steps x action_repeat",
+    "policy_steps": "policy steps received (steps that carry an action; the reset step does not)",
+    "updates": "learner updates done",
+    "train_ratio": "updates / policy steps after prefill (achieved)",
+    "train_ratio_target": "updates per policy step the limiter allows (cloud.train_ratio)",
+    "episodes_stored": "episodes with at least one chunk in the store",
+    "chunks_in_store": "chunks in the durable store (all processes, after de-duplication)",
+    "chunks_stored": "chunks acknowledged as stored by this process",
+    "chunks_duplicate": "chunks acknowledged as duplicates (already stored; a retry after a lost ack)",
+    "chunks_rejected": "chunks rejected (undecodable, wrong run/task/edge/shape, oversized)",
+    "ingest_busy": "ingest queries answered 'busy' (queue full; the edge retries)",
+    "ingest_pending": "ingest queries waiting for a worker now",
+    "bytes_received": "payload bytes of every ingest query (rejected and retried ones included)",
+    "bytes_stored": "bytes of the chunks stored (what the edges' uplinks cost)",
+    "uplink_bytes_per_edge": "bytes of every chunk in the store / edges_seen (what the budget compares)",
+    "replay_steps": "steps held in the replay's memory",
+    "replay_frames": "kept frames held in the replay (about steps / P)",
+    "replay_bytes": "bytes held in the replay",
+    "edges": "live edges (liveliness tokens)",
+    "edges_seen": "edges that ever joined or sent a chunk (kept in the checkpoint)",
+    "env_steps_per_s": "window: env steps received per second",
+    "updates_per_s": "window: updates per second",
+    "update_s": "seconds spent in Learner.update since start",
+    "sampler_wait_s": "seconds the learner waited for a prefetched batch",
+    "sample_s": "seconds the sampler thread spent building batches",
+    "bad_messages": "malformed statistics / eval results / liveliness keys ignored",
+    "train_episodes": "window: training episodes completed (every chunk stored)",
+    "train_return": "window: mean return of those episodes (null if none)",
+    "train_return_policy_version": "window: oldest policy version that acted in them",
+    "policy_lag_updates": "window: mean of (updates at ingest - updates of the chunk's policy version)",
+    "policy_lag_updates_max": "window: the largest such lag",
+    "uptime_s": "seconds since this process started",
+    "limiter_waits": "times the learner found no update budget (waiting for data)",
+    "limiter_wait_s": "seconds the learner waited for data",
+    "limiter_lag": "updates owed but not yet done (the learner is the slower side)",
+    "limiter_allowed": "updates the limiter allows for the data received",
+    "workers": "ingest worker processes (0: threads)",
+    "worker_processed": "chunks the workers decoded and stored or refused",
+    "worker_busy_s": "seconds the workers spent decoding and storing",
+    "worker_restarts": "worker processes restarted after dying",
+    "ingest_queue": "tasks queued for the workers",
+    "policy_version": "version of the newest weights (0: none yet)",
+    "weights_publishes": "weight versions published",
+    "weights_bytes": "bytes of the last weights message",
+    "downlink_bytes_per_edge": "weights bytes each edge has been sent (broadcasts + its share of latest replies)",
+    "weights_published_bytes": "bytes broadcast on the weights key (once per publish)",
+    "weights_latest_bytes": "bytes served by the weights/latest queryable",
+    "weights_latest_queries": "weights/latest queries answered",
+    "weights_skipped_budget": "publishes postponed by the downlink budget",
+    "downlink_per_uplink": "downlink_bytes_per_edge / uplink_bytes_per_edge",
+    "net_bytes_in": "payload bytes this process's zenoh session received",
+    "net_bytes_out": "payload bytes this process's zenoh session sent",
+    # kind "eval": one record per evaluation the edges ran
+    "eval_request": "eval: request id",
+    "eval_env_step": "eval: env step at which it was requested",
+    "eval_policy_version": "eval: oldest policy version that acted in its episodes",
+    "eval_return": "eval: mean return (policy mode, cfg.train.eval_eps episodes)",
+    "eval_return_std": "eval: standard deviation of the returns",
+    "eval_episodes": "eval: episodes counted",
+    "eval_returns": "eval: the returns",
+    "eval_partial": "eval: true if it timed out with fewer episodes than asked",
+}
+
+
+class CloudServer:
+    def __init__(self, cfg, transport, logdir: str, device: str, workers: int, stop: threading.Event,
+                 deadline_s: float = 0.0):
+        self.cfg, self.net, self.logdir, self.device, self.stop = cfg, transport, logdir, device, stop
+        self.run_id = cfg.transport.run_id
+        self.t0 = time.monotonic()
+        self.deadline = self.t0 + deadline_s if deadline_s > 0 else float("inf")
+        os.makedirs(logdir, exist_ok=True)
+        save_config(cfg, os.path.join(logdir, "config.yaml"))
+        if cfg.train.threads > 0:
+            torch.set_num_threads(cfg.train.threads)
+        self.action_repeat = cfg.env.action_repeat
+        self.store_root = os.path.join(logdir, "store")
+        self.store = ChunkStore(self.store_root)
+        t0 = time.monotonic()
+        self.replay = Replay(self.store, cfg)
+        log.info("replay rebuilt from %s: %s in %.1fs", self.store_root, self.replay.counters(), time.monotonic() - t0)
+        rules = Rules(self.run_id, canonical_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes)
+        self.pool = WorkerPool(workers, self.store_root, rules, queue_size=cfg.cloud.ingest_queue)
+        self.limiter = RateLimiter(train_ratio(cfg), prefill=cfg.train.prefill // self.action_repeat,
+                                   pretrain=cfg.train.pretrain)
+        self.metrics = MetricsLogger(logdir)
+        self.learner: Learner | None = None
+        self.publisher: WeightsPublisher | None = None
+        self.last_losses: dict[str, float] = {}
+        self.update_s = 0.0
+        self.sampler_wait_s = 0.0
+        self.edges: set[str] = set()
+        self.edges_seen: set[str] = set()
+        self.edge_stats: dict[str, dict] = {}
+        self.bad_messages = collections.Counter()
+        self._last_warn = 0.0
+        self._episode_parts: dict[str, list] = {}             # episode_id -> [chunks, of, reward]
+        self._train_returns: list[tuple[float, int]] = []     # completed since the last metrics line
+        self._lags: list[int] = []
+        self._lock = threading.Lock()
+        self.next_eval = cfg.train.eval_every
+        self.eval = EvalTracker(transport, self.run_id, cfg.train.eval_eps, cfg.cloud.eval_timeout_s)
+        self._last_ckpt_updates, self._last_ckpt_time = 0, time.monotonic()
+        self._restore()
+        self.ingest = IngestService(transport, self.run_id, self.pool, queue_size=cfg.cloud.ingest_queue,
+                                    max_bytes=cfg.cloud.max_chunk_bytes, on_stored=self._on_stored)
+        transport.watch_alive(keys.alive_all(self.run_id), self._on_alive)
+        transport.subscribe(keys.edge_stats_all(self.run_id), self._on_edge_stats, queue_size=256)
+        transport.subscribe(keys.eval_result_all(self.run_id), self.eval.on_result, queue_size=64)
+        transport.token(keys.alive(self.run_id, "cloud"))
+        self.sampler = Sampler(self.replay, cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, cfg.train.seed)
+        self._feeder = threading.Thread(target=self._feed, name="replay-feeder", daemon=True)
+        self._feeder.start()
+        self._rate = (time.monotonic(), self.policy_steps(), 0 if self.learner is None else self.learner.updates)
+
+    # -- counters ------------------------------------------------------------------------------
+    def policy_steps(self) -> int:
+        return int(self.replay.counters()["policy_steps_added"])
+
+    def env_steps(self) -> int:
+        return self.policy_steps() * self.action_repeat
+
+    @property
+    def updates(self) -> int:
+        return 0 if self.learner is None else self.learner.updates
+
+    # -- callbacks (transport threads) -----------------------------------------------------------
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            who = keys.who_of(self.run_id, key)
+        except ProtocolError:
+            self.bad_messages["alive"] += 1
+            return
+        if who == "cloud":
+            return
+        with self._lock:
+            (self.edges.add if alive else self.edges.discard)(who)
+            if alive:
+                self.edges_seen.add(who)
+        log.info("edge %s %s (%d live)", who, "joined" if alive else "left", len(self.edges))
+
+    def _on_edge_stats(self, msg) -> None:
+        try:
+            stats = decode(msg.payload, expect=EdgeStats)
+            if keys.who_of(self.run_id, msg.key) != stats.edge_id or stats.run_id != self.run_id:
+                raise ProtocolError("EdgeStats.edge_id", f"{stats.edge_id!r} of run {stats.run_id!r} on {msg.key}")
+        except ProtocolError as exc:
+            self.bad_messages["edge_stats"] += 1
+            self._warn(f"ignoring malformed edge stats on {msg.key}: {exc}")
+            return
+        with self._lock:
+            self.edge_stats[stats.edge_id] = stats.counters
+
+    def _warn(self, text: str) -> None:
+        now = time.monotonic()                   # at most one line a second: a flood must not flood the log
+        if now - self._last_warn >= 1.0:
+            self._last_warn = now
+            log.warning("%s (%d malformed messages so far)", text, sum(self.bad_messages.values()))
+
+    def _on_stored(self, result) -> None:
+        """A chunk was stored (first time): train returns per complete episode, policy lag."""
+        if result.eval:
+            return
+        with self._lock:
+            self.edges_seen.add(result.edge_id)
+            parts = self._episode_parts.setdefault(result.episode_id, [0, result.chunk_count, 0.0])
+            parts[0] += 1
+            parts[2] += result.reward_sum
+            if parts[0] >= parts[1]:
+                del self._episode_parts[result.episode_id]
+                self._train_returns.append((parts[2], result.policy_version))
+            if self.publisher is not None and result.policy_version >= 1:
+                lag = self.publisher.lag(result.policy_version, self.updates)
+                if lag is not None:
+                    self._lags.append(lag)
+
+    def _feed(self) -> None:
+        while not self.stop.is_set():
+            try:
+                added = self.replay.sync(self.store)
+            except Exception:
+                log.exception("replay sync failed")
+                added = 0
+            if not added:
+                self.stop.wait(0.1)
+
+    # -- learner -------------------------------------------------------------------------------
+    def _build_learner(self, action_dim: int) -> None:
+        self.learner = Learner(self.cfg, action_dim, device=self.device)
+        fp = fingerprint(self.cfg.model, action_dim)
+        self.publisher = WeightsPublisher(self.net, self.run_id, fp, dtype=self.cfg.cloud.weights_dtype,
+                                          every=self.cfg.cloud.publish_every, budget=self.cfg.cloud.downlink_budget)
+        log.info("learner built: algo %s, action_dim %d, device %s, fingerprint %s",
+                 self.cfg.agent.algo, action_dim, self.device, fp)
+
+    def _restore(self) -> None:
+        path = os.path.join(self.logdir, "checkpoint.pt")
+        loaded = load_checkpoint(path, map_location=self.device)
+        if loaded is None:
+            return
+        state, meta = loaded
+        self._build_learner(int(meta["action_dim"]))
+        self.learner.load_state_dict(state["learner"])
+        self.limiter.load_state_dict(state["limiter"])
+        self.publisher.load_state_dict(state["publisher"])
+        self.eval.request_id = int(meta.get("eval_request", 0))
+        self.edges_seen.update(meta.get("edges_seen", []))
+        self.next_eval = int(meta.get("next_eval", self.next_eval))
+        set_rng_state(state["rng"])
+        self._last_ckpt_updates = self.learner.updates
+        log.info("resumed from %s: %d updates, policy v%d, %d policy steps in the replay",
+                 path, self.learner.updates, self.publisher.version, self.policy_steps())
+        self.publisher.publish(self.learner.policy, self.learner.updates, self.env_steps(), live_edges=1)
+
+    def checkpoint(self) -> None:
+        if self.learner is None:
+            return
+        t0 = time.perf_counter()
+        state = {"learner": self.learner.state_dict(), "limiter": self.limiter.state_dict(),
+                 "publisher": self.publisher.state_dict(), "rng": rng_state()}
+        meta = {"action_dim": self.learner.action_dim, "updates": self.learner.updates,
+                "policy_steps": self.policy_steps(), "env_steps": self.env_steps(),
+                "policy_version": self.publisher.version, "eval_request": self.eval.request_id,
+                "next_eval": self.next_eval, "run_id": self.run_id, "time": time.time(),
+                "edges_seen": sorted(self.edges_seen)}
+        save_checkpoint(os.path.join(self.logdir, "checkpoint.pt"), state, meta)
+        self._last_ckpt_updates, self._last_ckpt_time = self.learner.updates, time.monotonic()
+        log.info("checkpoint at update %d (%.2fs)", self.learner.updates, time.perf_counter() - t0)
+
+    def _train_once(self) -> bool:
+        """One update if the limiter allows and a batch is ready; False if it waited instead."""
+        steps = self.policy_steps()
+        if self.limiter.budget(steps, self.updates) <= 0:
+            self.limiter.waiting(steps, self.updates)
+            self.stop.wait(0.02)
+            return False
+        t0 = time.perf_counter()
+        batch = self.sampler.get(timeout=0.1)
+        if batch is None:
+            self.sampler_wait_s += time.perf_counter() - t0
+            return False
+        self.limiter.running()
+        if self.learner is None:
+            self._build_learner(int(batch["action"].shape[-1]))
+        t1 = time.perf_counter()
+        self.last_losses = self.learner.update(batch)
+        self.update_s += time.perf_counter() - t1
+        return True
+
+    def _maybe_publish(self) -> None:
+        if self.learner is None or self.updates < self.cfg.train.pretrain:
+            return
+        with self._lock:
+            edges, seen = len(self.edges), max(1, len(self.edges_seen))
+        uplink = self.store.counters()["bytes"] / seen         # all chunks ever stored, like the downlink total
+        if self.publisher.due(self.updates, uplink, seen):
+            self.publisher.publish(self.learner.policy, self.updates, self.env_steps(), live_edges=edges)
+
+    def _maybe_checkpoint(self) -> None:
+        if self.learner is None or self.learner.updates == self._last_ckpt_updates:
+            return
+        every = self.cfg.train.checkpoint_every
+        if self.learner.updates - self._last_ckpt_updates >= every or \
+                time.monotonic() - self._last_ckpt_time >= self.cfg.cloud.checkpoint_every_s:
+            self.checkpoint()
+
+    def _maybe_eval(self) -> None:
+        record = self.eval.poll()
+        if record is not None:
+            self.metrics.write({"env_step": self.env_steps(), "updates": self.updates, **record})
+            log.info("eval %d: return %.1f over %d episodes (policy v%d)", record["eval_request"],
+                     record["eval_return"], record["eval_episodes"], record["eval_policy_version"])
+        if self.eval.busy() or self.publisher is None or self.publisher.version == 0:
+            return
+        if self.env_steps() >= self.next_eval:
+            with self._lock:
+                edges = len(self.edges)
+            if edges:
+                self.eval.start(self.publisher.version, self.env_steps(), edges)
+                while self.next_eval <= self.env_steps():
+                    self.next_eval += self.cfg.train.eval_every
+
+    # -- statistics ----------------------------------------------------------------------------
+    def record(self) -> tuple[dict, list[str]]:
+        now = time.monotonic()
+        steps, updates = self.policy_steps(), self.updates
+        t_prev, s_prev, u_prev = self._rate
+        dt = max(1e-9, now - t_prev)
+        self._rate = (now, steps, updates)
+        with self._lock:
+            rets, self._train_returns = self._train_returns, []
+            lags, self._lags = self._lags, []
+            edges = sorted(self.edges)
+            seen = max(1, len(self.edges_seen))
+        rc = self.replay.counters()
+        store = self.store.counters()
+        ing = self.ingest.snapshot()
+        out = {"kind": "stats", "env_step": steps * self.action_repeat, "policy_steps": steps,
+               "updates": updates, "train_ratio": updates / max(1, steps - self.limiter.prefill)
+               if steps > self.limiter.prefill else 0.0,
+               "train_ratio_target": self.limiter.ratio,
+               "episodes_stored": store["episodes"], "chunks_in_store": store["chunks"],
+               "chunks_stored": ing["chunks_stored"],
+               "chunks_duplicate": ing["chunks_duplicate"], "chunks_rejected": ing["chunks_rejected"],
+               "ingest_busy": ing["ingest_busy"], "ingest_pending": ing["ingest_pending"],
+               "bytes_received": ing["bytes_received"], "bytes_stored": ing["bytes_stored"],
+               "uplink_bytes_per_edge": store["bytes"] / seen,
+               "replay_steps": rc["steps"], "replay_frames": rc["frames"], "replay_bytes": rc["bytes"],
+               "edges": len(edges), "edges_seen": seen,
+               "env_steps_per_s": (steps - s_prev) * self.action_repeat / dt,
+               "updates_per_s": (updates - u_prev) / dt,
+               "update_s": self.update_s, "sampler_wait_s": self.sampler_wait_s,
+               "sample_s": self.sampler.sample_s, "bad_messages": float(sum(self.bad_messages.values())
+                                                                        + self.eval.bad_messages),
+               "train_episodes": len(rets),
+               "train_return": float(np.mean([r for r, _ in rets])) if rets else None,
+               "train_return_policy_version": min(v for _, v in rets) if rets else None,
+               "policy_lag_updates": float(np.mean(lags)) if lags else None,
+               "policy_lag_updates_max": float(np.max(lags)) if lags else None,
+               "uptime_s": now - self.t0}
+        out.update(self.limiter.stats(steps, updates))
+        out.update(self.pool.stats())
+        if self.publisher is not None:
+            out.update(self.publisher.stats(seen))
+            out["downlink_per_uplink"] = out["downlink_bytes_per_edge"] / max(1.0, out["uplink_bytes_per_edge"])
+        else:
+            out["policy_version"] = 0.0
+        net = self.net.counters.snapshot()
+        out["net_bytes_in"], out["net_bytes_out"] = float(net["bytes_in"]), float(net["bytes_out"])
+        for k, v in self.last_losses.items():
+            if k != "updates":
+                out[f"loss/{k}"] = v
+        return out, edges
+
+    def publish_stats(self) -> dict:
+        rec, edges = self.record()
+        self.metrics.write(rec)
+        counters = {k: float(v) for k, v in rec.items()
+                    if isinstance(v, (int, float)) and not isinstance(v, bool) and not k.startswith("loss/")}
+        losses = {k[5:]: float(v) for k, v in rec.items() if k.startswith("loss/")}
+        try:
+            self.net.put(keys.cloud_stats(self.run_id), encode(CloudStats(
+                run_id=self.run_id, time=time.time(), counters=counters, losses=losses, edges=edges)))
+        except Exception as exc:
+            log.debug("cloud stats not sent: %s", exc)
+        return rec
+
+    # -- the loop ------------------------------------------------------------------------------
+    def finished(self) -> bool:
+        steps = self.policy_steps()
+        return self.env_steps() >= self.cfg.train.steps and self.limiter.budget(steps, self.updates) == 0
+
+    def run(self) -> int:
+        next_stats = time.monotonic()
+        log.info("cloud serving run %s: train ratio %.3f updates/policy step, prefill %d policy steps",
+                 self.run_id, self.limiter.ratio, self.limiter.prefill)
+        while not self.stop.is_set() and time.monotonic() < self.deadline:
+            self._train_once()
+            self._maybe_publish()
+            self._maybe_checkpoint()
+            self._maybe_eval()
+            if time.monotonic() >= next_stats:
+                next_stats = time.monotonic() + self.cfg.cloud.stats_every_s
+                self.publish_stats()
+            if self.finished():
+                log.info("trained on %d env steps (train.steps): done", self.env_steps())
+                break
+        self.publish_stats()
+        self.checkpoint()
+        return 0
+
+    def close(self) -> None:
+        self.stop.set()
+        self.sampler.close()
+        self._feeder.join(2.0)
+        self.ingest.close()
+        self.pool.close()
+        if self.publisher is not None:
+            self.publisher.close()
+        self.metrics.close()

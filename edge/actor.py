@@ -1,0 +1,143 @@
+"""Algorithm 1's edge loop: act in the masked environment, record, hand the chunks to the outbox.
+
+    actor = Actor(env, weights, outbox, meta, chunk_steps, seed)
+    result = actor.run_episode(stop)                 # a training episode, uploaded
+    result = actor.run_episode(stop, eval=True)      # the policy's mode, not uploaded
+
+Until the first weights arrive the actions are uniform random (policy version -1); after that the
+shared inference function `policy_step` acts on the padded observation. New weights are swapped in
+between two steps (WeightsReceiver.current never blocks); the carry is kept across a swap, and
+reset when the first weights replace the random policy mid-episode. Every step records the version
+that chose its action, and a chunk reports the oldest of them.
+
+With `step_hz` the loop keeps a real device's control rate (simulation is faster than real time).
+
+Back-pressure: before an episode starts, the outbox must have room for one more episode of the
+size of the last one; if not, the loop stops stepping (and the outbox says so) until the uplink
+frees space. Nothing is ever dropped to make room.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from selfdreamer.common.policy import policy_step
+from selfdreamer.protocol import encode
+
+from .accounting import BandwidthCounters, EpisodeBytes, episode_bytes
+from .episode import EpisodeMeta, EpisodeRecorder
+from .outbox import Outbox
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    episode_id: str
+    eval: bool
+    steps: int                      # policy steps (actions taken)
+    env_steps: int                  # simulator steps (policy steps x action repeat)
+    ret: float
+    policy_version: int             # the oldest version that acted in the episode
+    chunks: int
+    bytes: EpisodeBytes
+
+
+class RandomPolicyOnly:
+    """Stands in for a WeightsReceiver when an edge runs without a cloud (benchmarks, tests)."""
+
+    def current(self):
+        return None, -1
+
+
+class Actor:
+    def __init__(self, env, weights, outbox: Outbox | None, meta: EpisodeMeta, chunk_steps: int,
+                 seed: int = 0, step_hz: float = 0.0):
+        self.env, self.weights, self.outbox = env, weights, outbox
+        self.step_period = 1.0 / step_hz if step_hz > 0 else 0.0
+        self.meta, self.chunk_steps = meta, chunk_steps
+        self.rng = np.random.default_rng(seed)
+        self.bandwidth = BandwidthCounters()
+        self.steps = self.env_steps = self.episodes = 0
+        self.eval_episodes = 0
+        self.act_s = self.env_s = 0.0     # time in policy_step and in env.step
+        self._last_size = 0
+        self._lock = threading.Lock()
+
+    def _act(self, policy, carry, step, first: bool, sample: bool):
+        if policy is None:
+            return carry, self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
+        t0 = time.perf_counter()
+        obs = np.array(step.obs[None])              # the env's frame is read-only; torch wants writable
+        carry, action = policy_step(policy, carry, obs, np.array([first]), sample=sample)
+        self.act_s += time.perf_counter() - t0
+        return carry, np.clip(action[0], -1.0, 1.0)
+
+    def run_episode(self, stop: threading.Event, eval: bool = False) -> EpisodeResult | None:
+        """One episode; None if `stop` was set before it was complete (the partial one is dropped)."""
+        if not eval and self.outbox is not None and self._last_size:
+            if not self.outbox.wait_for_room(self._last_size, stop):
+                return None
+        meta = EpisodeMeta(self.meta.run_id, self.meta.edge_id, self.env.task, self.env.period,
+                           self.env.phase, eval=eval).with_id()
+        rec = EpisodeRecorder(meta, self.env.action_dim, self.env.image_shape)
+        step = self.env.reset()
+        rec.add(step, -1)
+        policy, version = self.weights.current()
+        carry, first, ret = None, True, 0.0
+        env_steps0 = self.env.env_steps
+        tick = time.monotonic()
+        while not step.is_last:
+            if stop.is_set():
+                return None
+            if self.step_period:                                  # a real device's control rate
+                tick += self.step_period
+                stop.wait(max(0.0, tick - time.monotonic()))
+            new_policy, new_version = self.weights.current()      # the swap point: between steps
+            if new_policy is not policy:
+                if policy is None:                                # random -> first weights: fresh latent
+                    carry, first = None, True
+                policy, version = new_policy, new_version
+            carry, action = self._act(policy, carry, step, first, sample=not eval)
+            first = False
+            t0 = time.perf_counter()
+            step = self.env.step(action)
+            self.env_s += time.perf_counter() - t0
+            rec.add(step, version)
+            ret += step.reward
+        chunks = rec.chunks(self.chunk_steps)
+        encoded = [encode(c) for c in chunks]
+        nbytes = episode_bytes(chunks, encoded)
+        steps, env_steps = rec.steps - 1, self.env.env_steps - env_steps0
+        with self._lock:
+            if eval:
+                self.eval_episodes += 1
+            else:
+                self.episodes += 1
+                self.steps += steps
+                self.env_steps += env_steps
+                self.bandwidth.add(nbytes)
+        if not eval and self.outbox is not None:
+            if not self._enqueue(chunks, encoded, stop):
+                return None
+        return EpisodeResult(meta.episode_id, eval, steps, env_steps, ret,
+                             min(c.policy_version for c in chunks), len(chunks), nbytes)
+
+    def _enqueue(self, chunks, encoded, stop) -> bool:
+        self._last_size = sum(len(b) for b in encoded)
+        for chunk, data in zip(chunks, encoded):
+            if not self.outbox.wait_for_room(len(data), stop):
+                log.warning("stopped while the outbox was full: episode %s not saved", chunk.episode_id)
+                return False
+            self.outbox.put(data, f"{chunk.episode_id}-{chunk.chunk_index}")
+        return True
+
+
+def item_ids(item) -> tuple[str, int]:
+    """(episode_id, chunk_index) back from an outbox item's name `{episode_id}-{chunk_index}`."""
+    episode, _, index = item.name.rpartition("-")
+    return (episode, int(index)) if index.isdigit() else ("", -1)
