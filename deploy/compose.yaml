@@ -84,6 +84,9 @@ services:
       - ${SD_REPLICA:-0}          # replica index, so there every replica gets 0 (see the README)
       - --outbox                  # per replica: the container's own /tmp in Docker, the logdir locally
       - ${SD_OUTBOX:-/tmp/selfdreamer-outbox}/${SD_INSTANCE:-edge}
+      - --set                     # pause between episodes while the learner owes more updates than
+      - edge.max_cloud_lag=${SD_MAX_CLOUD_LAG:-50}   # this: a CPU learner then still trains at the
+                                  # train ratio on data from recent policies (0 = never pause)
     deploy:
       replicas: ${SD_EDGES:-2}
     depends_on:

@@ -2,6 +2,7 @@
 the edge table lists the edges, and a screenshot is saved to runs/test-artifacts/."""
 import shutil
 import sys
+import time
 
 import pytest
 
@@ -39,9 +40,16 @@ def live_dashboard():
 
 
 def test_charts_hold_data_in_a_real_browser(live_dashboard):
-    dom = dump_dom(live_dashboard + "?poll=500")
-    points = chart_points(dom)
-    assert set(points) == CHARTS, points
+    # The history grows as the fake stack reports; on a loaded machine a page loaded early can hold
+    # fewer points, so load it again (a fresh browser each time) until every chart has several.
+    deadline = time.monotonic() + 90
+    while True:
+        dom = dump_dom(live_dashboard + "?poll=500")
+        points = chart_points(dom)
+        assert set(points) == CHARTS, points
+        if all(n >= 4 for n in points.values()) or time.monotonic() > deadline:
+            break
+        time.sleep(2)
     empty = [name for name, n in points.items() if n == 0]
     assert not empty, f"charts without data: {empty} ({points})"
     assert all(n >= 4 for n in points.values()), points

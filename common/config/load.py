@@ -161,8 +161,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"agent.algo: unknown algorithm {cfg.agent.algo!r} (known: {', '.join(ALGOS)})")
     if cfg.env.mask_period < 1:
         raise ConfigError(f"env.mask_period: must be >= 1, got {cfg.env.mask_period}")
-    if not 0 <= cfg.env.mask_phase < cfg.env.mask_period:
-        raise ConfigError(f"env.mask_phase: must be in [0, {cfg.env.mask_period}), got {cfg.env.mask_phase}")
+    if cfg.env.mask_phase != 0:
+        # Algorithm 1 keeps step 1 (the reset frame), which every chunk's padding starts from; the
+        # wire format carries the phase so that other producers can declare theirs.
+        raise ConfigError(f"env.mask_phase: only 0 (Algorithm 1: the reset frame is kept) is supported, "
+                          f"got {cfg.env.mask_phase}")
     if cfg.env.render not in ("faithful", "fast"):
         raise ConfigError(f"env.render: expected 'faithful' or 'fast', got {cfg.env.render!r}")
     if cfg.train.precision not in ("32", "bf16"):
