@@ -81,7 +81,7 @@ services:
       - --edge-id
       - ${SD_INSTANCE:-}          # the launcher's edge-1, edge-2, ...; in Docker empty = from the host name
       - --seed                    # replicas must not replay each other's episodes; Docker has no
-      - ${SD_REPLICA:-0}          # replica index, so there every replica gets 0 (see the README)
+      - ${SD_REPLICA:-auto}       # replica index, so there the seed comes from the edge id (host name)
       - --outbox                  # per replica: the container's own /tmp in Docker, the logdir locally
       - ${SD_OUTBOX:-/tmp/selfdreamer-outbox}/${SD_INSTANCE:-edge}
       - --set                     # pause between episodes while the learner owes more updates than

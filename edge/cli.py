@@ -53,7 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--task", help="DMC task (env.task)")
     ap.add_argument("--mask-period", type=int, help="keep every P-th frame (env.mask_period)")
     ap.add_argument("--edge-id", help="unique id of this edge (default: edge-<hostname>)")
-    ap.add_argument("--seed", type=int, help="environment and exploration seed (default: train.seed)")
+    ap.add_argument("--seed", type=_seed, help="environment and exploration seed, or 'auto' for one derived "
+                    "from the edge id, so that replicas differ (default: train.seed)")
     ap.add_argument("--episodes", type=int, help="run N training episodes, exit once all are acknowledged")
     ap.add_argument("--outbox", help="outbox folder (default: <tmp>/selfdreamer-outbox-<run>-<edge>)")
     ap.add_argument("--background", help="natural-background videos folder (turns them on)")
@@ -67,8 +68,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
+def _seed(text: str):
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or 'auto', got {text!r}") from None
+
+
 def build_config(args):
     over = list(args.set)
+    if args.seed == "auto":   # replicas of one compose service share a command line but not an id
+        args.seed = zlib.crc32((args.edge_id or default_edge_id()).encode()) % (1 << 31)
     flag = {"env.task": args.task, "env.mask_period": args.mask_period, "edge.edge_id": args.edge_id,
             "edge.server": args.server, "edge.episodes": args.episodes, "edge.outbox": args.outbox,
             "train.seed": args.seed, "transport.run_id": args.run_id, "edge.deadline_s": args.deadline}
