@@ -24,13 +24,16 @@ import threading
 
 from selfdreamer.common.config import ConfigError, load_config
 from selfdreamer.common.config.net import session_kwargs
+from selfdreamer.protocol.session import TransportError
 
 log = logging.getLogger("selfdreamer.cloud")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="selfdreamer-cloud", description=__doc__.splitlines()[0])
-    ap.add_argument("--workers", type=int, help="ingest worker processes (cloud.workers; 0 = threads)")
+    ap.add_argument("--workers", type=int, help="ingest worker processes (cloud.workers), plus "
+                    "cloud.batch_workers processes that hold the replay and build batches; 0 = all "
+                    "of it in threads of the learner's process")
     ap.add_argument("--listen", help="embedded router endpoint (cloud.listen), e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--connect", nargs="+", help="join these routers as a client instead of embedding one")
     ap.add_argument("--algo", help="agent.algo")
@@ -57,7 +60,7 @@ def build_config(args):
 
 
 def session_spec(cfg):
-    from selfdreamer.protocol.transport import SessionSpec
+    from selfdreamer.protocol.session import SessionSpec
     if cfg.cloud.connect:
         return SessionSpec(mode="client", connect=tuple(cfg.cloud.connect), **session_kwargs(cfg.transport))
     # transport.listen adds endpoints (e.g. tls/... beside tcp/...); transport.connect joins a router mesh
@@ -73,17 +76,19 @@ def main(argv=None) -> int:
         cfg = build_config(args)
         from selfdreamer.protocol import keys
         keys.check_id("run_id", cfg.transport.run_id)
-        if cfg.cloud.workers < 0:
-            raise ValueError(f"cloud.workers: must be >= 0, got {cfg.cloud.workers}")
+        for name in ("workers", "batch_workers", "prefetch"):
+            if getattr(cfg.cloud, name) < (1 if name == "prefetch" else 0):
+                raise ValueError(f"cloud.{name}: must be >= {1 if name == 'prefetch' else 0}, "
+                                 f"got {getattr(cfg.cloud, name)}")
         spec = session_spec(cfg)
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, TransportError) as exc:
         print(f"selfdreamer-cloud: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
 
-    from selfdreamer.protocol.transport import Transport, TransportError
+    from selfdreamer.protocol.transport import Transport
     from .server import CloudServer
     server = None
     try:

@@ -1,13 +1,19 @@
-"""Training batches prepared ahead of the learner, in a thread.
+"""Training batches prepared in the learner's own process (`--workers 0`, or cloud.batch_workers 0).
 
-    sampler = Sampler(replay, batch, length, depth, seed)
-    batch = sampler.get(timeout)        # None if none is ready yet
+    source = LocalBatches(store, batch, length, depth, seed, capacity)
+    batch = source.get(timeout)        # None if none is ready yet
+    source.counters()                  # the replay's counters
+    source.close()
 
+The replay lives in this process: a feeder thread brings the chunks the store gained (written by
+the ingest threads or workers) into it, and a sampler thread prefetches `depth` padded batches.
 Replay.sample gathers numpy arrays (which release the GIL), so building the next batches overlaps
-the learner's update; `depth` bounds the memory they take.
+the learner's update, but decoding chunks and gathering still share the learner's interpreter;
+batchworkers.py moves both into other processes with the same interface.
 """
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -16,20 +22,35 @@ import numpy as np
 
 from .replay import Replay
 
+log = logging.getLogger(__name__)
 
-class Sampler:
-    """Prefetches training batches in a thread (numpy gathers release the GIL)."""
 
-    def __init__(self, replay: Replay, batch: int, length: int, depth: int, seed: int):
-        self.replay, self.batch, self.length = replay, batch, length
+class LocalBatches:
+    def __init__(self, store, batch: int, length: int, depth: int, seed: int, capacity: int = 0):
+        self.store, self.batch, self.length = store, batch, length
+        t0 = time.monotonic()
+        self.replay = Replay(store, capacity=capacity)
+        log.info("replay rebuilt from the store: %s in %.1fs", self.replay.counters(), time.monotonic() - t0)
         self.rng = np.random.default_rng(seed)
         self._queue: queue.Queue = queue.Queue(max(1, depth))
         self._stop = threading.Event()
         self.sample_s = 0.0
-        self._thread = threading.Thread(target=self._run, name="sampler", daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._feed, name="replay-feeder", daemon=True),
+                         threading.Thread(target=self._sample, name="sampler", daemon=True)]
+        for t in self._threads:
+            t.start()
 
-    def _run(self) -> None:
+    def _feed(self) -> None:
+        while not self._stop.is_set():
+            try:
+                added = self.replay.sync(self.store)
+            except Exception:
+                log.exception("replay sync failed")
+                added = 0
+            if not added:
+                self._stop.wait(0.1)
+
+    def _sample(self) -> None:
         while not self._stop.is_set():
             if not self.replay.can_sample(self.length):
                 self._stop.wait(0.05)
@@ -50,6 +71,19 @@ class Sampler:
         except queue.Empty:
             return None
 
+    def synced(self) -> bool:
+        return True                        # the constructor rebuilt the replay from the store
+
+    def counters(self) -> dict[str, int]:
+        return self.replay.counters()
+
+    def pids(self) -> list[int]:
+        return []
+
+    def stats(self) -> dict[str, float]:
+        return {"batch_workers": 0.0, "batch_worker_restarts": 0.0}
+
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(2.0)
+        for t in self._threads:
+            t.join(2.0)

@@ -6,8 +6,10 @@
 
 Threads and processes:
 - ingest (ingest.py + workers.py): validate, de-duplicate, store durably, then ack;
-- feeder thread: `Replay.sync(store)` brings new chunks from disk into the replay;
-- sampler thread (sampler.py): prepares `cloud.prefetch` padded batches ahead of the learner;
+- batches: with `--workers N > 0`, `cloud.batch_workers` processes (batchworkers.py) each keep a
+  replay synced from the store and hand padded batches over in shared memory, so this process
+  decodes no chunk and gathers no batch; with `--workers 0` a feeder and a sampler thread
+  (sampler.py) do the same here. Either prepares `cloud.prefetch` batches ahead of the learner;
 - main thread (this loop): the rate limiter decides whether an update is owed; if so it takes a
   batch and runs one `Learner.update`; publishes weights when due (publisher.py); checkpoints;
   schedules the evaluation episodes run by the edges (evaluation.py); writes metrics.jsonl (its
@@ -40,8 +42,8 @@ from .evaluation import EvalTracker
 from .ingest import IngestService, Rules, canonical_task
 from .limiter import RateLimiter
 from .publisher import WeightsPublisher
-from .replay import Replay
-from .sampler import Sampler
+from .batchworkers import BatchWorkers
+from .sampler import LocalBatches
 from .store import ChunkStore
 from .workers import WorkerPool
 
@@ -78,7 +80,7 @@ METRICS_FIELDS = {
     "updates_per_s": "window: updates per second",
     "update_s": "seconds spent in Learner.update since start",
     "sampler_wait_s": "seconds the learner waited for a prefetched batch",
-    "sample_s": "seconds the sampler thread spent building batches",
+    "sample_s": "seconds spent building batches (the sampler thread, or all batch workers)",
     "bad_messages": "malformed statistics / eval results / liveliness keys ignored",
     "train_episodes": "window: training episodes completed (every chunk stored)",
     "train_return": "window: mean return of those episodes (null if none)",
@@ -95,6 +97,8 @@ METRICS_FIELDS = {
     "worker_busy_s": "seconds the workers spent decoding and storing",
     "worker_restarts": "worker processes restarted after dying",
     "ingest_queue": "tasks queued for the workers",
+    "batch_workers": "processes holding the replay and building batches (0: threads of the learner)",
+    "batch_worker_restarts": "batch worker processes restarted after dying",
     "policy_version": "version of the newest weights (0: none yet)",
     "weights_publishes": "weight versions published",
     "weights_bytes": "bytes of the last weights message",
@@ -132,9 +136,7 @@ class CloudServer:
         self.action_repeat = cfg.env.action_repeat
         self.store_root = os.path.join(logdir, "store")
         self.store = ChunkStore(self.store_root)
-        t0 = time.monotonic()
-        self.replay = Replay(self.store, cfg)
-        log.info("replay rebuilt from %s: %s in %.1fs", self.store_root, self.replay.counters(), time.monotonic() - t0)
+        self.batches = self._batch_source(cfg, workers)
         rules = Rules(self.run_id, canonical_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes)
         self.pool = WorkerPool(workers, self.store_root, rules, queue_size=cfg.cloud.ingest_queue)
         self.limiter = RateLimiter(train_ratio(cfg), prefill=cfg.train.prefill // self.action_repeat,
@@ -164,14 +166,24 @@ class CloudServer:
         transport.subscribe(keys.edge_stats_all(self.run_id), self._on_edge_stats, queue_size=256)
         transport.subscribe(keys.eval_result_all(self.run_id), self.eval.on_result, queue_size=64)
         transport.token(keys.alive(self.run_id, "cloud"))
-        self.sampler = Sampler(self.replay, cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, cfg.train.seed)
-        self._feeder = threading.Thread(target=self._feed, name="replay-feeder", daemon=True)
-        self._feeder.start()
         self._rate = (time.monotonic(), self.policy_steps(), 0 if self.learner is None else self.learner.updates)
+
+    def _batch_source(self, cfg, workers: int):
+        args = (cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, cfg.train.seed)
+        if workers > 0 and cfg.cloud.batch_workers > 0:
+            source = BatchWorkers(cfg.cloud.batch_workers, self.store_root, *args,
+                                  capacity=cfg.train.replay_capacity)
+            end = time.monotonic() + 600            # the restored counters must be known before resuming
+            while not source.synced() and time.monotonic() < end and not self.stop.is_set():
+                time.sleep(0.05)
+            log.info("replay rebuilt from %s in %d batch worker(s): %s", self.store_root,
+                     cfg.cloud.batch_workers, source.counters())
+            return source
+        return LocalBatches(self.store, *args, capacity=cfg.train.replay_capacity)
 
     # -- counters ------------------------------------------------------------------------------
     def policy_steps(self) -> int:
-        return int(self.replay.counters()["policy_steps_added"])
+        return int(self.batches.counters()["policy_steps_added"])
 
     def env_steps(self) -> int:
         return self.policy_steps() * self.action_repeat
@@ -230,16 +242,6 @@ class CloudServer:
                 if lag is not None:
                     self._lags.append(lag)
 
-    def _feed(self) -> None:
-        while not self.stop.is_set():
-            try:
-                added = self.replay.sync(self.store)
-            except Exception:
-                log.exception("replay sync failed")
-                added = 0
-            if not added:
-                self.stop.wait(0.1)
-
     # -- learner -------------------------------------------------------------------------------
     def _build_learner(self, action_dim: int) -> None:
         self.learner = Learner(self.cfg, action_dim, device=self.device)
@@ -291,7 +293,7 @@ class CloudServer:
             self.stop.wait(0.02)
             return False
         t0 = time.perf_counter()
-        batch = self.sampler.get(timeout=0.1)
+        batch = self.batches.get(timeout=0.1)
         if batch is None:
             self.sampler_wait_s += time.perf_counter() - t0
             return False
@@ -302,6 +304,12 @@ class CloudServer:
         self.last_losses = self.learner.update(batch)
         self.update_s += time.perf_counter() - t1
         return True
+
+    def _refresh_store(self) -> None:
+        try:
+            self.store.refresh()
+        except OSError as exc:
+            log.warning("chunk store index not refreshed: %s", exc)
 
     def _maybe_publish(self) -> None:
         if self.learner is None or self.updates < self.cfg.train.pretrain:
@@ -348,7 +356,7 @@ class CloudServer:
             lags, self._lags = self._lags, []
             edges = sorted(self.edges)
             seen = max(1, len(self.edges_seen))
-        rc = self.replay.counters()
+        rc = self.batches.counters()
         store = self.store.counters()
         ing = self.ingest.snapshot()
         out = {"kind": "stats", "env_step": steps * self.action_repeat, "policy_steps": steps,
@@ -366,7 +374,7 @@ class CloudServer:
                "env_steps_per_s": (steps - s_prev) * self.action_repeat / dt,
                "updates_per_s": (updates - u_prev) / dt,
                "update_s": self.update_s, "sampler_wait_s": self.sampler_wait_s,
-               "sample_s": self.sampler.sample_s, "bad_messages": float(sum(self.bad_messages.values())
+               "sample_s": self.batches.sample_s, "bad_messages": float(sum(self.bad_messages.values())
                                                                         + self.eval.bad_messages),
                "train_episodes": len(rets),
                "train_return": float(np.mean([r for r, _ in rets])) if rets else None,
@@ -376,6 +384,7 @@ class CloudServer:
                "uptime_s": now - self.t0}
         out.update(self.limiter.stats(steps, updates))
         out.update(self.pool.stats())
+        out.update(self.batches.stats())
         if self.publisher is not None:
             out.update(self.publisher.stats(seen))
             out["downlink_per_uplink"] = out["downlink_bytes_per_edge"] / max(1.0, out["uplink_bytes_per_edge"])
@@ -410,7 +419,11 @@ class CloudServer:
         next_stats = time.monotonic()
         log.info("cloud serving run %s: train ratio %.3f updates/policy step, prefill %d policy steps",
                  self.run_id, self.limiter.ratio, self.limiter.prefill)
+        next_refresh = 0.0
         while not self.stop.is_set() and time.monotonic() < self.deadline:
+            if time.monotonic() >= next_refresh:     # the store's counters (uplink bytes, chunks) follow
+                next_refresh = time.monotonic() + 0.5    # what the ingest workers wrote
+                self._refresh_store()
             self._train_once()
             self._maybe_publish()
             self._maybe_checkpoint()
@@ -421,14 +434,14 @@ class CloudServer:
             if self.finished():
                 log.info("trained on %d env steps (train.steps): done", self.env_steps())
                 break
+        self._refresh_store()
         self.publish_stats()
         self.checkpoint()
         return 0
 
     def close(self) -> None:
         self.stop.set()
-        self.sampler.close()
-        self._feeder.join(2.0)
+        self.batches.close()
         self.ingest.close()
         self.pool.close()
         if self.publisher is not None:

@@ -51,6 +51,8 @@ services:
       - ${SD_WORKERS:-2}
       - --logdir
       - /logdir/cloud
+    shm_size: 1gb                 # batch workers hand batches over in /dev/shm (Docker's default is 64 MB;
+                                  # a paper-preset batch is 31 MB, cloud.prefetch of them per batch worker)
     ports:                        # published on the host's loopback unless SD_PUBLISH_HOST=0.0.0.0
       - ${SD_PUBLISH_HOST:-127.0.0.1}:${SD_ZENOH_PORT:-7447}:${SD_ZENOH_PORT:-7447}   # edges connect here
     healthcheck:                  # healthy = the cloud's liveliness token is visible on its router

@@ -43,9 +43,12 @@ import psutil
 from .compose import Project, Service, resolve_executable
 from .console import Console
 
-# Sets PR_SET_PDEATHSIG (prctl option 1) and execs the real command, keeping its pid.
+# Sets PR_SET_PDEATHSIG (prctl option 1) and execs the real command, keeping its pid. SIGKILL, not
+# SIGTERM: with the launcher gone nobody escalates, and a child slow to handle SIGTERM (a zenoh
+# session closing against a router that died at the same moment) would outlive it. Nothing is lost:
+# chunks are durable before their ack, outboxes are on disk, checkpoints are written atomically.
 _PDEATHSIG = ("import ctypes,os,signal,sys\n"
-              "try: ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)\n"
+              "try: ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)\n"
               "except (AttributeError, OSError): pass\n"                  # not Linux: no prctl"
               "os.getppid() == int(sys.argv[1]) or os._exit(111)\n"      # launcher already gone
               "os.execvpe(sys.argv[2], sys.argv[2:], os.environ)\n")

@@ -41,6 +41,7 @@ import numpy as np
 from selfdreamer.common.config import ConfigError, load_config
 from selfdreamer.common.config.net import session_kwargs
 from selfdreamer.protocol import EdgeStats, EvalRequest, EvalResult, ProtocolError, decode, encode, keys
+from selfdreamer.protocol.session import SessionSpec, TransportError
 
 log = logging.getLogger("selfdreamer.edge")
 
@@ -307,18 +308,18 @@ def main(argv=None) -> int:
             cfg = replace_path(cfg, "edge.edge_id", default_edge_id())
         keys.check_id("edge_id", cfg.edge.edge_id)
         keys.check_id("run_id", cfg.transport.run_id)
-    except (ConfigError, ProtocolError, ValueError) as exc:
+        # peer mode without a listener: open() never waits for the router, reconnects on its own
+        spec = SessionSpec(mode="peer", connect=(cfg.edge.server,), **session_kwargs(cfg.transport))
+    except (ConfigError, ProtocolError, ValueError, TransportError) as exc:
         print(f"selfdreamer-edge: {exc}", file=sys.stderr)
         return 2
-    from selfdreamer.protocol.transport import SessionSpec, Transport
+    from selfdreamer.protocol.transport import Transport
     import torch
     torch.set_num_threads(1)       # batch-1 inference: more threads only contend (6x slower on 2 cores)
 
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    # peer mode without a listener: open() never waits for the router, reconnects on its own
-    spec = SessionSpec(mode="peer", connect=(cfg.edge.server,), **session_kwargs(cfg.transport))
     status, edge = 1, None
     try:
         with Transport.open(spec, stop) as net:

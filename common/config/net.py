@@ -12,6 +12,11 @@ class TransportConfig:
     lease_ms: int = 3000                       # a hung process is declared gone after about this
     tx_queue_data: int = 16                    # zenoh tx queue batches (16 = max; helps MB messages)
     open_timeout_s: float = 30.0               # client mode: keep retrying open() this long
+    # tls/ and quic/ endpoints (see protocol/session.py): PEM files; empty = not used
+    tls_root_ca: str = ""                      # CA that signed the routers' certificates (connecting side)
+    tls_certificate: str = ""                  # this node's certificate (listening side; both with mTLS)
+    tls_private_key: str = ""
+    tls_mtls: bool = False                     # routers accept only clients with a CA-signed certificate
 
 
 @dataclass(frozen=True)
@@ -45,7 +50,8 @@ class CloudConfig:
     stats_every_s: float = 2.0
     max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
     ingest_queue: int = 256                    # queries waiting for a worker; beyond that: `busy`
-    prefetch: int = 2                          # training batches prepared ahead of the learner
+    prefetch: int = 2                          # training batches prepared ahead of the learner (per batch worker)
+    batch_workers: int = 1                     # with workers > 0: processes that hold the replay and build batches
     eval_timeout_s: float = 600.0              # give up collecting one evaluation's returns after this
     checkpoint_every_s: float = 300.0          # also checkpoint on this clock (plus train.checkpoint_every)
     deadline_s: float = 0.0                    # stop after this long (0 = run until train.steps or a signal)
@@ -54,7 +60,9 @@ class CloudConfig:
 def session_kwargs(t: TransportConfig) -> dict:
     """The TransportConfig fields a protocol.transport.SessionSpec takes (mode/endpoints apart)."""
     return {"shared_memory": t.shared_memory, "max_message_bytes": t.max_message_bytes,
-            "lease_ms": t.lease_ms, "tx_queue_data": t.tx_queue_data, "open_timeout_s": t.open_timeout_s}
+            "lease_ms": t.lease_ms, "tx_queue_data": t.tx_queue_data, "open_timeout_s": t.open_timeout_s,
+            "tls_root_ca": t.tls_root_ca, "tls_certificate": t.tls_certificate,
+            "tls_private_key": t.tls_private_key, "tls_mtls": t.tls_mtls}
 
 
 def train_ratio(cfg) -> float:
