@@ -16,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "e2e": "selfdreamer.benchmarks.e2e",                   # distributed vs single-process throughput
     "ingest": "selfdreamer.benchmarks.ingest",             # cloud ingest capacity per --workers
     "weights": "selfdreamer.benchmarks.weights",           # weights bytes per publish, publish-to-swap latency
+    "weights-fidelity": "selfdreamer.benchmarks.weights_fidelity",  # trained policy after float16/int8 vs float32
     "link-budget": "selfdreamer.benchmarks.link_budget",   # uplink/downlink bytes per env step vs raw
 }
 

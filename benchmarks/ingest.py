@@ -1,19 +1,21 @@
 """Ingest capacity: synthetic edges flood valid chunks; chunks/s and MB/s durably stored and acked.
 
     python -m selfdreamer.benchmarks.ingest [--workers 0 1 2 4] [--flooders 2] [--chunks 150]
-        [--in-flight 4] [--steps 501] [--repeats 3] [--train] [--json FILE]
+        [--in-flight 4] [--steps 501] [--repeats 3] [--train] [--preset debug] [--json FILE]
 
-For each --workers value a fresh `selfdreamer-cloud` (debug preset, training held back by a huge
+For each --workers value a fresh `selfdreamer-cloud` (--preset, training held back by a huge
 prefill so only ingest runs, shared memory off) is started, then `--flooders` client processes.
 Each flooder pre-encodes `--chunks` distinct valid EpisodeChunks the size of a full P=2 episode
 (501 steps, 251 kept 64x64 frames; frames are a fixed background with a noisy patch, about 0.35 MB
 on the wire like cheetah_run at P=2), waits for a common start signal, then keeps `--in-flight`
 queries open, each carrying a chunk and waiting for its Ack. Only "stored" acks count, and each is
 sent after the cloud's fsync + link. Capacity = all stored chunks / (last ack - first send).
-workers 0 = the same work in two threads of the cloud process (the baseline). With --train the
-learner trains at the same time (debug preset, 1 update per policy step, so it is never short of
-budget) and the table adds its updates/s during the flood: what --workers is for is keeping
-ingest off the learner's interpreter.
+workers 0 = ingest in two threads of the cloud process and the replay (decoding every chunk again)
+and the batch sampler in two more: the baseline. workers N >= 1 = N ingest processes plus one batch
+worker process that holds the replay and hands batches over in shared memory. With --train the
+learner trains at the same time (1 update per policy step, so it is never short of budget) and
+the table adds its updates/s during the flood: what --workers is for is keeping ingest and batch
+preparation off the learner's interpreter.
 """
 from __future__ import annotations
 
@@ -107,14 +109,15 @@ def flood(args) -> int:
     return 0
 
 
-def run_case(workers: int, flooders: int, chunks: int, in_flight: int, steps: int, train: bool) -> dict:
+def run_case(workers: int, flooders: int, chunks: int, in_flight: int, steps: int, train: bool,
+             preset: str = "debug") -> dict:
     from selfdreamer.deploy.relay import free_port
     folder = tempfile.mkdtemp(prefix="sd-ingest-")
     port, run = free_port(), f"ib{workers}"
     env = dict(os.environ, MUJOCO_GL="egl")
     cloud_log = open(os.path.join(folder, "cloud.log"), "w")
     cloud = subprocess.Popen([sys.executable, "-m", "selfdreamer.cloud.cli", "--workers", str(workers), "--listen",
-                              f"tcp/127.0.0.1:{port}", "--preset", "debug", "--run-id", run, "--logdir",
+                              f"tcp/127.0.0.1:{port}", "--preset", preset, "--run-id", run, "--logdir",
                               os.path.join(folder, "cloud"), "--deadline", "600", "--set", "train.steps=1000000000", "--set", "cloud.stats_every_s=0.5",
                               "--set", "train.threads=1",
                               *(["--set", "train.prefill=0", "--set", "cloud.train_ratio=1.0"] if train
@@ -171,13 +174,15 @@ def run_case(workers: int, flooders: int, chunks: int, in_flight: int, steps: in
     during = [r for r in recs if t0 <= r["time"] <= t1 + 0.5]
     ups = ((during[-1]["updates"] - during[0]["updates"]) / (during[-1]["time"] - during[0]["time"])
            if len(during) >= 2 and during[-1]["time"] > during[0]["time"] else None)
+    du = during[-1]["updates"] - during[0]["updates"] if len(during) >= 2 else 0
+    wait_ms = (1000 * (during[-1]["sampler_wait_s"] - during[0]["sampler_wait_s"]) / du) if du > 0 else None
     shutil.rmtree(folder, ignore_errors=True)
     return {"workers": workers, "flooders": flooders, "in_flight": in_flight, "chunks": stored, "on_disk": on_disk,
             "chunk_bytes": nbytes / max(1, stored), "wall_s": wall, "chunks_per_s": stored / wall,
             "MB_per_s": nbytes / wall / 1e6, "ack_p50_ms": 1000 * float(np.median(lat)),
             "ack_p99_ms": 1000 * float(np.percentile(lat, 99)), "busy": sum(r["busy"] for r in res),
             "other_retries": sum(r["other"] for r in res), "decode_store_ms": worker_ms,
-            "updates_per_s_during": ups}
+            "updates_per_s_during": ups, "batch_wait_ms_per_update": wait_ms}
 
 
 def median_row(runs: list[dict]) -> dict:
@@ -197,7 +202,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=501)
     ap.add_argument("--repeats", type=int, default=3, help="runs per case; the table shows the median")
     ap.add_argument("--train", action="store_true",
-                    help="let the learner train (debug preset, 1 update per policy step) during the flood")
+                    help="let the learner train (1 update per policy step, never short of budget) during the flood")
+    ap.add_argument("--preset", default="debug", help="the cloud's preset (with --train: the learner's size)")
     ap.add_argument("--warmup", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--json")
     ap.add_argument("--flood", action="store_true", help=argparse.SUPPRESS)
@@ -215,19 +221,23 @@ def main(argv=None) -> int:
         rows.append([])
     for _ in range(args.repeats):
         for i, w in enumerate(args.workers):
-            rows[i].append(run_case(w, args.flooders, args.chunks, args.in_flight, args.steps, args.train))
+            rows[i].append(run_case(w, args.flooders, args.chunks, args.in_flight, args.steps, args.train, args.preset))
     rows = [median_row(runs) for runs in rows]
     head = ("workers", "chunks stored", "on disk", "KB/chunk", "chunks/s", "MB/s", "ack p50 ms", "ack p99 ms",
-            "decode+store ms/chunk", "busy retries", "learner updates/s meanwhile", "chunks/s of each run")
+            "decode+store ms/chunk", "busy retries", "learner updates/s meanwhile",
+            "learner wait for a batch, ms/update", "chunks/s of each run")
     print(f"{args.flooders} flooder processes x {args.in_flight} in flight, {args.chunks} chunks each; cloud = "
-          f"embedded router + ingest, {'training meanwhile' if args.train else 'no training'}; SHM off; "
+          f"embedded router + ingest, {f'training ({args.preset} preset) meanwhile' if args.train else 'no training'}; "
+          f"SHM off; "
           f"{os.cpu_count()} CPUs")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for r in rows:
         print(f"{r['workers']} | {r['chunks']} | {r['on_disk']} | {r['chunk_bytes'] / 1e3:.0f} | {r['chunks_per_s']:.1f} | "
               f"{r['MB_per_s']:.1f} | {r['ack_p50_ms']:.1f} | {r['ack_p99_ms']:.1f} | {r['decode_store_ms']:.1f} | {r['busy']} | "
-              f"{'-' if r['updates_per_s_during'] is None else round(r['updates_per_s_during'], 1)} | {r['runs_chunks_per_s']}")
+              f"{'-' if r['updates_per_s_during'] is None else round(r['updates_per_s_during'], 1)} | "
+              f"{'-' if r['batch_wait_ms_per_update'] is None else round(r['batch_wait_ms_per_update'], 1)} | "
+              f"{r['runs_chunks_per_s']}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=1)

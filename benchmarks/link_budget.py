@@ -8,7 +8,7 @@ faithful rendering) through MaskedEnv -> EpisodeRecorder -> encode, exactly what
 raw is every frame of every step plus float32 actions and rewards (edge/accounting.py).
 
 Downlink: the encoded PolicyWeights message of `--preset`'s policy (encoder + RSSM + actor, what an
-edge needs) in float16 and float32, at three cadences:
+edge needs) in float16, float32 and int8 (per-row scales), at three cadences:
 - "every 100": a publish every cloud.publish_every = 100 updates regardless of bytes;
 - "budget": the default, cloud/publisher.py's rule: at least publish_every updates apart AND downlink
   per edge <= cloud.downlink_budget (1.0) x uplink per edge, so the interval in updates is
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     for task in args.tasks:
         for period in args.periods:
             u = uplink(task, period, args.episodes, args.seed, cfg.edge.chunk_steps)
-            for dtype in ("float16", "float32"):
+            for dtype in ("float16", "float32", "int8"):
                 key = (u["action_dim"], dtype)
                 if key not in sizes:
                     sizes[key] = weights_size(args.preset, u["action_dim"], dtype)

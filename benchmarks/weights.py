@@ -1,6 +1,6 @@
 """Weights downlink: bytes per publish and publish-to-swap latency on an edge, over real Zenoh.
 
-    python -m selfdreamer.benchmarks.weights [--presets debug small paper] [--dtypes float16 float32]
+    python -m selfdreamer.benchmarks.weights [--presets debug small paper] [--dtypes float16 float32 int8]
         [--publishes 8] [--interval 1.0] [--tick-ms 10] [--json FILE]
 
 This process is the cloud's side: an embedded router (shared memory off, so bytes really cross the
@@ -128,7 +128,7 @@ def run_case(preset: str, dtype: str, publishes: int, interval: float, tick_ms: 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["debug", "small", "paper"])
-    ap.add_argument("--dtypes", nargs="+", default=["float16", "float32"])
+    ap.add_argument("--dtypes", nargs="+", default=["float16", "float32", "int8"])
     ap.add_argument("--publishes", type=int, default=8)
     ap.add_argument("--interval", type=float, default=1.0, help="seconds between publishes")
     ap.add_argument("--tick-ms", type=float, default=10.0, help="the edge's control-loop period")

@@ -16,11 +16,13 @@ import json
 import numpy as np
 import torch
 
+from selfdreamer.protocol.messages import SCALE_SUFFIX   # int8: "<name>:scale", float32 per row of "<name>"
+
 from .config.model import ModelConfig
 from .policy import Policy
 
 FORMAT = "selfdreamer-policy-v1"
-DTYPES = ("float16", "float32")
+DTYPES = ("float16", "float32", "int8")
 
 
 class WeightsMismatch(ValueError):
@@ -49,13 +51,51 @@ def policy_fingerprint(policy: Policy) -> str:
     return fingerprint(policy.model_cfg, policy.action_dim)
 
 
+def quantize_int8(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric per-row int8: w ~ q x scale[row], q in [-127, 127], |error| <= scale / 2."""
+    rows = w.reshape(w.shape[0], -1).astype(np.float32)
+    peak = np.abs(rows).max(axis=1)
+    scale = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
+    q = np.clip(np.rint(rows / scale[:, None]), -127, 127).astype(np.int8)
+    return q.reshape(w.shape), scale
+
+
 def export_policy(policy: Policy, dtype: str = "float16") -> dict[str, np.ndarray]:
-    """name -> numpy array of `dtype`, for exactly the parameters policy_step reads."""
+    """name -> numpy array of `dtype`, for exactly the parameters policy_step reads.
+    int8: tensors of 2+ dims as int8 plus "<name>:scale" (float32, per row); vectors as float16."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype: expected one of {DTYPES}, got {dtype!r}")
+    out: dict[str, np.ndarray] = {}
     with torch.no_grad():
-        return {name: p.detach().float().cpu().numpy().astype(dtype)
-                for name, p in policy.edge_tensors().items()}
+        for name, p in policy.edge_tensors().items():
+            w = p.detach().float().cpu().numpy()
+            if dtype != "int8":
+                out[name] = w.astype(dtype)
+            elif w.ndim >= 2:
+                out[name], out[name + SCALE_SUFFIX] = quantize_int8(w)
+            else:
+                out[name] = w.astype(np.float16)
+    return out
+
+
+def dequantize(tensors: dict) -> dict[str, np.ndarray]:
+    """Exported tensors of any dtype -> name -> float32 values (int8 rows times their scales)."""
+    out = {}
+    for name, arr in tensors.items():
+        if name.endswith(SCALE_SUFFIX):
+            continue
+        arr = np.asarray(arr)
+        if arr.dtype == np.int8:
+            scale = tensors.get(name + SCALE_SUFFIX)
+            if scale is None:
+                raise WeightsMismatch(f"policy weights {name}: int8 without its scale {name + SCALE_SUFFIX!r}")
+            scale = np.asarray(scale, np.float32)
+            if scale.shape != arr.shape[:1] or not np.isfinite(scale).all():
+                raise WeightsMismatch(f"policy weights {name + SCALE_SUFFIX}: expected {arr.shape[0]} finite "
+                                      f"scales, got shape {scale.shape}")
+            arr = arr.astype(np.float32) * scale.reshape(-1, *([1] * (arr.ndim - 1)))
+        out[name] = arr
+    return out
 
 
 def import_policy(policy: Policy, tensors: dict, fingerprint_: str) -> None:
@@ -68,6 +108,10 @@ def import_policy(policy: Policy, tensors: dict, fingerprint_: str) -> None:
             f"{policy.model_cfg.rssm.deter}/{policy.model_cfg.rssm.stoch}/"
             f"{policy.model_cfg.rssm.posterior}), got {fingerprint_!r}")
     params = policy.edge_tensors()
+    orphans = sorted(n for n in tensors if n.endswith(SCALE_SUFFIX) and n[:-len(SCALE_SUFFIX)] not in tensors)
+    if orphans:
+        raise WeightsMismatch(f"policy weights: scales without their tensor: {orphans[:5]}")
+    tensors = dequantize(tensors)
     missing = sorted(set(params) - set(tensors))
     extra = sorted(set(tensors) - set(params))
     if missing or extra:
@@ -78,8 +122,8 @@ def import_policy(policy: Policy, tensors: dict, fingerprint_: str) -> None:
         arr = np.asarray(tensors[name])
         if tuple(arr.shape) != tuple(p.shape):
             raise WeightsMismatch(f"policy weights {name}: expected shape {tuple(p.shape)}, got {tuple(arr.shape)}")
-        if arr.dtype.name not in DTYPES:
-            raise WeightsMismatch(f"policy weights {name}: expected float16/float32, got {arr.dtype}")
+        if arr.dtype.name not in ("float16", "float32"):
+            raise WeightsMismatch(f"policy weights {name}: expected float16/float32/int8, got {arr.dtype}")
         if not np.isfinite(arr).all():
             raise WeightsMismatch(f"policy weights {name}: contains NaN or inf")
         arrays[name] = arr

@@ -33,7 +33,8 @@ MAX_RETURNS = 10_000         # rows of EdgeStats.returns
 MAX_EVAL_EPISODES = 1_000
 MAX_NAME_LEN = 256           # tensor, counter and fingerprint names
 MAX_REASON_LEN = 1_024       # Ack.reason
-WEIGHT_DTYPES = ("float16", "float32")
+WEIGHT_DTYPES = ("float16", "float32", "int8")   # PolicyWeights.dtype: the scheme of its tensors
+SCALE_SUFFIX = ":scale"      # int8 scheme: tensor "<name>:scale" (float32, one per row) dequantizes "<name>"
 ACK_STATUSES = ("stored", "duplicate", "rejected")
 
 
@@ -91,10 +92,10 @@ class PolicyWeights(Message):
     run_id: str
     version: int
     fingerprint: str
-    dtype: str                   # "float16" | "float32"
+    dtype: str                   # "float16" | "float32" | "int8" (see _check_weights)
     updates: int
     env_steps: int
-    tensors: dict                # name -> np.ndarray of `dtype`
+    tensors: dict                # name -> np.ndarray of `dtype` (int8: plus scales and float16 vectors)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -362,7 +363,7 @@ SPECS = {
     PolicyWeights: (
         _RUN, ("version", Int(0, MAX_INT)), ("fingerprint", Text(MAX_NAME_LEN, 1, printable=True)),
         ("dtype", Choice(WEIGHT_DTYPES)), ("updates", Int(0, MAX_INT)),
-        ("env_steps", Int(0, MAX_INT)), ("tensors", ArrayMap(WEIGHT_DTYPES)),
+        ("env_steps", Int(0, MAX_INT)), ("tensors", ArrayMap(("float16", "float32", "int8"))),
     ),
     Ack: (
         _RUN, ("episode_id", Id()), ("chunk_index", Int(0, MAX_CHUNKS - 1)),
@@ -414,10 +415,37 @@ def _check_chunk(m: EpisodeChunk, dims):
 
 
 def _check_weights(m: PolicyWeights, dims):
+    """float16 / float32: every tensor has that dtype. int8: every tensor of 2+ dims is int8 in
+    [-127, 127] with a float32 "<name>:scale" of shape (rows,), finite and > 0 (value = q x scale
+    of its row); tensors of 0 or 1 dims (biases, norms) are float16; nothing else."""
+    field = "PolicyWeights.tensors"
+    if m.dtype != "int8":
+        for tensor_name, array in m.tensors.items():
+            if array.dtype != np.dtype(m.dtype):
+                raise ProtocolError(f"{field}[{tensor_name!r}]",
+                                    f"dtype {array.dtype} but the message dtype is {m.dtype}")
+        return
     for tensor_name, array in m.tensors.items():
-        if array.dtype != np.dtype(m.dtype):
-            raise ProtocolError(f"PolicyWeights.tensors[{tensor_name!r}]",
-                                f"dtype {array.dtype} but the message dtype is {m.dtype}")
+        where = f"{field}[{tensor_name!r}]"
+        if tensor_name.endswith(SCALE_SUFFIX):
+            base = m.tensors.get(tensor_name[:-len(SCALE_SUFFIX)])
+            if base is None or base.dtype != np.int8:
+                raise ProtocolError(where, "a scale without its int8 tensor")
+            if array.dtype != np.float32 or array.shape != base.shape[:1]:
+                raise ProtocolError(where, f"{array.dtype} {short(array.shape)}, expected float32 "
+                                           f"({base.shape[0]},): one scale per row")
+            if not (array > 0).all():
+                raise ProtocolError(where, f"scales must be > 0, got min {float(array.min())!r}")
+        elif array.dtype == np.int8:
+            if array.ndim < 2:
+                raise ProtocolError(where, f"int8 with shape {short(array.shape)}: only tensors of 2+ dims are quantized")
+            if (array == -128).any():
+                raise ProtocolError(where, "int8 value -128 (the range is [-127, 127])")
+            if tensor_name + SCALE_SUFFIX not in m.tensors:
+                raise ProtocolError(where, f"int8 without its scale {tensor_name + SCALE_SUFFIX!r}")
+        elif array.dtype != np.float16 or array.ndim > 1:
+            raise ProtocolError(where, f"{array.dtype} {short(array.shape)} in an int8 message: "
+                                       "tensors of 2+ dims are int8, others float16")
 
 
 _CROSS_CHECKS = {EpisodeChunk: _check_chunk, PolicyWeights: _check_weights}

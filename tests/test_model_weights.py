@@ -1,5 +1,4 @@
 """Edge weight export/import and the architecture fingerprint."""
-import dataclasses
 
 import numpy as np
 import pytest
@@ -86,3 +85,40 @@ def test_import_refuses_mismatches_and_changes_nothing(cfg):
         import_policy(dst, nan, expected)
     for n, p in dst.state_dict().items():
         assert torch.equal(p, before[n]), n
+
+
+def test_int8_weights_are_per_row_quantized_and_act_like_the_source(cfg):
+    torch.manual_seed(0)
+    src = Policy(cfg.model, 2)
+    tensors = export_policy(src, "int8")
+    params = src.edge_tensors()
+    for name, p in params.items():
+        w = p.detach().numpy()
+        if w.ndim >= 2:
+            q, scale = tensors[name], tensors[name + ":scale"]
+            assert q.dtype == np.int8 and scale.dtype == np.float32 and scale.shape == (w.shape[0],)
+            assert q.min() >= -127
+            err = np.abs(q.astype(np.float32) * scale.reshape(-1, *[1] * (w.ndim - 1)) - w)
+            assert (err <= scale.reshape(-1, *[1] * (w.ndim - 1)) / 2 + 1e-7).all(), name
+        else:
+            assert tensors[name].dtype == np.float16
+    f16 = sum(v.nbytes for v in export_policy(src, "float16").values())
+    assert sum(v.nbytes for v in tensors.values()) < 0.6 * f16          # about half of float16
+    dst = Policy(cfg.model, 2)
+    import_policy(dst, tensors, fingerprint(cfg.model, 2))
+    obs = np.random.default_rng(0).integers(0, 255, (3, 64, 64, 3), dtype=np.uint8)
+    a_src, h_src = _run(src, obs, 7)
+    a_dst, h_dst = _run(dst, obs, 7)
+    np.testing.assert_allclose(a_dst, a_src, atol=0.05)
+    np.testing.assert_allclose(h_dst, h_src, atol=0.05)
+
+
+def test_int8_import_refuses_a_missing_or_orphan_scale(cfg):
+    good = export_policy(Policy(cfg.model, 2), "int8")
+    dst = Policy(cfg.model, 2)
+    fp = fingerprint(cfg.model, 2)
+    name = next(n for n, v in good.items() if v.dtype == np.int8)
+    with pytest.raises(WeightsMismatch, match=f"{name}: int8 without its scale"):
+        import_policy(dst, {k: v for k, v in good.items() if k != name + ":scale"}, fp)
+    with pytest.raises(WeightsMismatch, match="scales without their tensor"):
+        import_policy(dst, dict(good, **{"nothing:scale": np.ones(3, np.float32)}), fp)

@@ -41,6 +41,14 @@ def make_weights(dtype="float16", **change):
     return PolicyWeights(**fields)
 
 
+def make_weights8(**change):
+    tensors = {"encoder.conv0.weight": RNG.integers(-127, 128, (4, 3, 2, 2)).astype(np.int8),
+               "encoder.conv0.weight:scale": RNG.uniform(0.001, 0.1, 4).astype(np.float32),
+               "actor.bias": RNG.normal(size=(6,)).astype(np.float16), "scale": np.array(0.5, np.float16)}
+    w = make_weights("float16", tensors={**tensors, **change})
+    return PolicyWeights(**{**w.__dict__, "dtype": "int8"})
+
+
 SAMPLES = {
     "chunk": make_chunk(),
     "chunk-p1": make_chunk(period=1, T=5),
@@ -50,6 +58,7 @@ SAMPLES = {
     "weights16": make_weights("float16"),
     "weights32": make_weights("float32"),
     "weights-empty": make_weights(tensors={}),
+    "weights8": make_weights8(),
     "ack": Ack("run-1", "edge.1-0123456789ab", 3, "rejected", "EpisodeChunk.actions[3, 1]: 1.5 outside"),
     "ack-unicode": Ack("run-1", "ep", 0, "stored", "été ✓"),
     "edge-stats": EdgeStats("run-1", "edge.1", 1.7e9, {"steps": 1000.0, "wire_bytes": 123456.0},
@@ -482,7 +491,25 @@ def test_rejects_oversized_chunk_steps():
 
 
 W16 = SAMPLES["weights16"]
+W8 = SAMPLES["weights8"]
+_W8 = dict(W8.tensors)
 BAD_OTHERS = [
+    (W8, dict(tensors={k: v for k, v in _W8.items() if not k.endswith(":scale")}),
+     "PolicyWeights.tensors['encoder.conv0.weight']", ["without its scale 'encoder.conv0.weight:scale'"]),
+    (W8, dict(tensors={**_W8, "actor.w:scale": np.ones(2, np.float32)}), "PolicyWeights.tensors['actor.w:scale']",
+     ["a scale without its int8 tensor"]),
+    (W8, dict(tensors={**_W8, "encoder.conv0.weight:scale": np.ones(3, np.float32)}),
+     "PolicyWeights.tensors['encoder.conv0.weight:scale']", ["(3,)", "one scale per row"]),
+    (W8, dict(tensors={**_W8, "encoder.conv0.weight:scale": np.zeros(4, np.float32)}),
+     "PolicyWeights.tensors['encoder.conv0.weight:scale']", ["> 0"]),
+    (W8, dict(tensors={**_W8, "v": np.zeros(3, np.int8), "v:scale": np.ones(3, np.float32)}),
+     "PolicyWeights.tensors['v']", ["only tensors of 2+ dims"]),
+    (W8, dict(tensors={**_W8, "encoder.conv0.weight": np.full((4, 3, 2, 2), -128, np.int8)}),
+     "PolicyWeights.tensors['encoder.conv0.weight']", ["-128"]),
+    (W8, dict(tensors={**_W8, "m": np.zeros((2, 2), np.float16)}), "PolicyWeights.tensors['m']",
+     ["2+ dims are int8"]),
+    (W16, dict(tensors={**W16.tensors, "q": np.zeros((2, 2), np.int8)}), "PolicyWeights.tensors['q']",
+     ["int8", "float16"]),
     (W16, dict(dtype="float64"), "PolicyWeights.dtype", ["'float64'"]),
     (W16, dict(tensors={**W16.tensors, "x": np.zeros(3, np.float32)}), "PolicyWeights.tensors['x']",
      ["float32", "float16"]),

@@ -52,10 +52,21 @@ def chunks(draw):
 
 @st.composite
 def weights(draw):
-    dtype = draw(st.sampled_from(["float16", "float32"]))
+    dtype = draw(st.sampled_from(["float16", "float32", "int8"]))
     shapes = st.lists(st.integers(0, 4), max_size=3).map(tuple)
-    tensors = draw(st.dictionaries(names, hnp.arrays(dtype, shapes, elements=st.floats(
-        -100, 100, width=16 if dtype == "float16" else 32)), max_size=4))
+    if dtype != "int8":
+        tensors = draw(st.dictionaries(names, hnp.arrays(dtype, shapes, elements=st.floats(
+            -100, 100, width=16 if dtype == "float16" else 32)), max_size=4))
+    else:                       # matrices as int8 with a positive float32 scale per row, vectors float16
+        tensors = {}
+        for name in draw(st.lists(names.filter(lambda n: not n.endswith(":scale")), max_size=3, unique=True)):
+            shape = draw(st.lists(st.integers(0, 4), max_size=3).map(tuple))
+            if len(shape) >= 2:
+                tensors[name] = draw(hnp.arrays(np.int8, shape, elements=st.integers(-127, 127)))
+                tensors[name + ":scale"] = draw(hnp.arrays(np.float32, shape[:1], elements=st.floats(
+                    2.0 ** -20, 8.0, width=32)))
+            else:
+                tensors[name] = draw(hnp.arrays(np.float16, shape, elements=st.floats(-100, 100, width=16)))
     return PolicyWeights(draw(ids), draw(ints), draw(names), dtype, draw(ints), draw(ints), tensors)
 
 

@@ -46,7 +46,7 @@ class CloudConfig:
     train_ratio: float = 0.0                   # updates per policy step received; 0 = train_steps / train_every
     publish_every: int = 100                   # at least this many updates between weight publishes
     downlink_budget: float = 1.0               # per edge: weights bytes sent <= this x chunk bytes received
-    weights_dtype: str = "float16"             # float16 or float32 on the wire
+    weights_dtype: str = "float16"             # float16, float32 or int8 (per-row scales) on the wire
     stats_every_s: float = 2.0
     max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
     ingest_queue: int = 256                    # queries waiting for a worker; beyond that: `busy`

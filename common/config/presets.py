@@ -18,13 +18,16 @@ PRESETS: dict[str, dict] = {
         },
         # ACT prototypes move ~lr/|c| rad per update: 1e-3 lets them settle within a ~5k-update run.
         # 20 entropy samples instead of 100 saves ~10% of a CPU update (the entropy bonus is 1e-4).
+        # A CPU run makes a few thousand updates, not the reference's 1e5: learning rates 2x (model)
+        # and ~4x (actor, critic) the reference's, as in Dreamer v1's model lr (6e-4).
         "agent": {"proto": {"num_prototypes": 256, "freeze_iters": 500},
                   "act": {"lr": 1e-3},
-                  "behavior": {"entropy_samples": 20}},
-        # About an hour on an idle 2-core CPU (~0.6 s per update at 16 x 32 with two views):
-        # the reference's ratio (1 update per 5 policy steps), prefill and pretrain; 5 eval episodes.
-        "train": {"batch": 16, "length": 32, "steps": 50_000, "prefill": 5000, "pretrain": 100,
-                  "train_every": 5, "eval_every": 5000, "eval_eps": 5, "log_every": 1000,
+                  "behavior": {"entropy_samples": 20},
+                  "optim": {"model_lr": 6e-4, "actor_lr": 3e-4, "critic_lr": 3e-4}},
+        # About an hour on an idle 2-core CPU (~0.75 s per update at 16 x 32 with two views):
+        # 1 update per 4 policy steps, the reference's prefill and pretrain; 5 eval episodes.
+        "train": {"batch": 16, "length": 32, "steps": 40_000, "prefill": 5000, "pretrain": 100,
+                  "train_every": 4, "eval_every": 5000, "eval_eps": 5, "log_every": 1000,
                   "checkpoint_every": 500},
     },
     "debug": {
