@@ -197,6 +197,28 @@ def test_receiver_keeps_latest_refuses_mismatch_and_swaps_between_steps(model, c
     assert rx.current()[1] == 9
 
 
+def test_publisher_int8_reaches_the_receiver_dequantized(model):
+    cfg, fp = model
+    net = FakeNetwork()
+    cloud, edge = net.transport("cloud"), net.transport("edge")
+    rx = WeightsReceiver(edge, RUN, lambda: Policy(cfg.model, 6), fp).start()
+    pub = WeightsPublisher(cloud, RUN, fp, dtype="int8", every=1, budget=100.0)
+    src = Policy(cfg.model, 6)
+    try:
+        size = pub.publish(src, 1, 10)
+        f16 = len(weights_bytes(cfg, fp, 1, src))
+        assert size < 0.75 * f16                      # int8 matrices; biases stay float16
+        assert wait_for(lambda: rx.current()[1] == 1)
+    finally:
+        rx.stop()
+    policy, _ = rx.current()
+    for name, p in src.edge_tensors().items():
+        got = policy.edge_tensors()[name].detach().numpy()
+        want = p.detach().numpy()
+        assert np.abs(got - want).max() <= np.abs(want).max() / 127 + 1e-3, name
+    assert rx.snapshot()["weights_refused"] == 0
+
+
 def test_receiver_fetches_latest_when_joining_late(model):
     cfg, fp = model
     net = FakeNetwork()
