@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+from selfdreamer.benchmarks.table import print_table, write_json
+
 
 def synthetic_chunks(run: str, edge: str, n: int, steps: int, period: int, seed: int):
     from selfdreamer.protocol import EpisodeChunk, encode
@@ -230,17 +232,13 @@ def main(argv=None) -> int:
           f"embedded router + ingest, {f'training ({args.preset} preset) meanwhile' if args.train else 'no training'}; "
           f"SHM off; "
           f"{os.cpu_count()} CPUs")
-    print(" | ".join(head))
-    print(" | ".join("---" for _ in head))
-    for r in rows:
-        print(f"{r['workers']} | {r['chunks']} | {r['on_disk']} | {r['chunk_bytes'] / 1e3:.0f} | {r['chunks_per_s']:.1f} | "
-              f"{r['MB_per_s']:.1f} | {r['ack_p50_ms']:.1f} | {r['ack_p99_ms']:.1f} | {r['decode_store_ms']:.1f} | {r['busy']} | "
-              f"{'-' if r['updates_per_s_during'] is None else round(r['updates_per_s_during'], 1)} | "
-              f"{'-' if r['batch_wait_ms_per_update'] is None else round(r['batch_wait_ms_per_update'], 1)} | "
-              f"{r['runs_chunks_per_s']}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=1)
+    opt = lambda x: "-" if x is None else round(x, 1)           # noqa: E731
+    print_table(head, ([r["workers"], r["chunks"], r["on_disk"], f"{r['chunk_bytes'] / 1e3:.0f}",
+                        f"{r['chunks_per_s']:.1f}", f"{r['MB_per_s']:.1f}", f"{r['ack_p50_ms']:.1f}",
+                        f"{r['ack_p99_ms']:.1f}", f"{r['decode_store_ms']:.1f}", r["busy"],
+                        opt(r["updates_per_s_during"]), opt(r["batch_wait_ms_per_update"]),
+                        r["runs_chunks_per_s"]] for r in rows))
+    write_json(args.json, rows)
     return 0
 
 

@@ -22,10 +22,11 @@ A trained policy moves more than a random one, so real episodes compress somewha
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import numpy as np
+
+from selfdreamer.benchmarks.table import print_table, write_json
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -105,17 +106,13 @@ def main(argv=None) -> int:
             "down@budget B/step", "interval upd", "interval eps", "lag upd")
     print(f"preset {args.preset}: train ratio {ratio} updates/policy step, publish_every {every}, "
           f"downlink budget {budget} x uplink; per edge, per env step (random policy, faithful render)")
-    print(" | ".join(head))
-    print(" | ".join("---" for _ in head))
-    for r in rows:
-        print(f"{r['task']} | {r['P']} | {r['dtype']} | {r['raw_B_per_env_step']:.0f} | {r['up_B_per_env_step']:.0f} | "
-              f"{r['raw_over_up']:.1f}x | {r['weights_bytes']:,} | {r['down_fixed_B_per_env_step']:.0f} | "
-              f"{r['down_budget_B_per_env_step']:.0f} | {r['publish_interval_updates']:.0f} | "
-              f"{r['publish_interval_episodes']:.1f} | {r['mean_lag_updates']:.0f}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"preset": args.preset, "train_ratio": ratio, "publish_every": every, "budget": budget,
-                       "rows": rows}, fh, indent=1)
+    print_table(head, ([r["task"], r["P"], r["dtype"], f"{r['raw_B_per_env_step']:.0f}",
+                        f"{r['up_B_per_env_step']:.0f}", f"{r['raw_over_up']:.1f}x", f"{r['weights_bytes']:,}",
+                        f"{r['down_fixed_B_per_env_step']:.0f}", f"{r['down_budget_B_per_env_step']:.0f}",
+                        f"{r['publish_interval_updates']:.0f}", f"{r['publish_interval_episodes']:.1f}",
+                        f"{r['mean_lag_updates']:.0f}"] for r in rows))
+    write_json(args.json, {"preset": args.preset, "train_ratio": ratio, "publish_every": every, "budget": budget,
+                           "rows": rows})
     return 0
 
 

@@ -26,6 +26,8 @@ import time
 
 import numpy as np
 
+from selfdreamer.benchmarks.table import print_table, write_json
+
 
 def receiver(args) -> int:
     import torch
@@ -150,16 +152,11 @@ def main(argv=None) -> int:
             "publish->swap p50 ms", "max ms", "longest control tick ms")
     print(f"{args.publishes} publishes {args.interval}s apart, edge control loop every {args.tick_ms} ms, "
           f"router in this process, receiver in another, SHM off")
-    print(" | ".join(head))
-    print(" | ".join("---" for _ in head))
     fmt = lambda x: "-" if x is None else f"{x:.1f}"            # noqa: E731
-    for r in rows:
-        print(f"{r['preset']} | {r['dtype']} | {r['bytes']:,} | {r['received']}/{r['publishes']} | "
-              f"{fmt(r['export_encode_ms'])} | {fmt(r['transfer_load_ms'])} | {fmt(r['swap_p50_ms'])} | "
-              f"{fmt(r['swap_max_ms'])} | {fmt(r['max_tick_ms'])}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=1)
+    print_table(head, ([r["preset"], r["dtype"], f"{r['bytes']:,}", f"{r['received']}/{r['publishes']}",
+                        fmt(r["export_encode_ms"]), fmt(r["transfer_load_ms"]), fmt(r["swap_p50_ms"]),
+                        fmt(r["swap_max_ms"]), fmt(r["max_tick_ms"])] for r in rows))
+    write_json(args.json, rows)
     return 0
 
 

@@ -15,7 +15,6 @@ difference| (actions live in [-1, 1]) and the relative difference of the determi
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -29,6 +28,8 @@ from selfdreamer.common.config import load_config
 from selfdreamer.common.policy import Policy, policy_step
 from selfdreamer.common.weights import export_policy, fingerprint, import_policy
 from selfdreamer.protocol import PolicyWeights, decode, encode
+
+from selfdreamer.benchmarks.table import print_table, write_json
 
 
 def trained_policy(logdir: str) -> tuple[Policy, object, dict]:
@@ -94,15 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"policy of {args.logdir} ({cfg.env.task}, preset {cfg.preset}, {meta['updates']} updates) against its "
           f"float32 self, over {len(episodes)} stored episodes ({rows[0]['steps']} steps), mode actions")
     head = ("dtype", "bytes", "vs float32", "|da| mean", "|da| p99", "|da| max", "h rel diff mean", "h rel diff max")
-    print(" | ".join(head))
-    print(" | ".join("---" for _ in head))
-    for r in rows:
-        print(f"{r['dtype']} | {r['bytes']:,} | {r['bytes_vs_float32']:.2f} | {r['action_diff_mean']:.4f} | "
-              f"{r['action_diff_p99']:.4f} | {r['action_diff_max']:.4f} | {r['deter_rel_diff_mean']:.4f} | "
-              f"{r['deter_rel_diff_max']:.4f}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=1)
+    print_table(head, ([r["dtype"], f"{r['bytes']:,}", f"{r['bytes_vs_float32']:.2f}"]
+                       + [f"{r[k]:.4f}" for k in ("action_diff_mean", "action_diff_p99", "action_diff_max",
+                                                  "deter_rel_diff_mean", "deter_rel_diff_max")] for r in rows))
+    write_json(args.json, rows)
     return 0
 
 
