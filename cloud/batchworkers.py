@@ -9,7 +9,8 @@ With `--workers N > 0` the learner's process neither decodes a chunk nor gathers
 the `cloud.batch_workers` processes keeps its own Replay, synced from the chunk store on disk (the
 ingest workers write it), samples padded batches with its own seed and writes each into one of
 `depth` shared-memory slots it owns. The learner copies a ready slot out (one memcpy) and gives it
-back. Only slot numbers and counters cross the process boundary; batch bytes never go through a
+back. Only slot numbers and counters cross the process boundary (each worker has its own pipe, so
+a worker killed in the middle of a message cannot jam the others); batch bytes never go through a
 pipe or a pickle.
 
 Counters: every worker publishes its replay's counters into a shared array after each sync. The
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import multiprocessing.connection as mpc
 import os
 import queue
 import signal
@@ -69,7 +71,7 @@ def slot_views(buf, layout) -> dict[str, np.ndarray]:
 
 
 def _batch_main(index: int, gen: int, store_root: str, capacity: int, batch: int, length: int,
-                depth: int, seed: int, free_q, ready_q, counters) -> None:
+                depth: int, seed: int, free_q, conn, counters) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)           # the parent decides when workers end
     parent = os.getppid()
     store = ChunkStore(store_root)
@@ -113,7 +115,7 @@ def _batch_main(index: int, gen: int, store_root: str, capacity: int, batch: int
                     shm = shared_memory.SharedMemory(create=True, size=slot_bytes(layout))
                     shms.append(shm)
                     views.append(slot_views(shm.buf, layout))
-                ready_q.put(("slots", index, gen, [s.name for s in shms], layout))
+                conn.send(("slots", index, gen, [s.name for s in shms], layout))
             try:
                 slot = free_q.get(timeout=0.1)
             except queue.Empty:
@@ -127,7 +129,7 @@ def _batch_main(index: int, gen: int, store_root: str, capacity: int, batch: int
             sample_s += time.perf_counter() - t0
             with counters.get_lock():
                 counters[_SAMPLE_S] = sample_s
-            ready_q.put(("batch", index, gen, slot))
+            conn.send(("batch", index, gen, slot))
     finally:
         done.set()
         views.clear()
@@ -142,6 +144,7 @@ class _Worker:
         self.index, self.gen = index, -1
         self.proc = None
         self.free_q = None
+        self.conn = None                  # the receiving end of this generation's pipe
         self.counters = None
         self.shms: list[shared_memory.SharedMemory] = []
         self.views: list[dict[str, np.ndarray]] = []
@@ -167,7 +170,7 @@ class BatchWorkers:
         self.restarts = 0
         self._last = dict.fromkeys(COUNTER_KEYS, 0)
         self._ctx = mp.get_context("spawn")
-        self._ready = self._ctx.Queue()
+        self._retired: list = []           # pipes of dead workers, closed by get() (it may be waiting on them)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._workers = [_Worker(i) for i in range(workers)]
@@ -183,11 +186,15 @@ class BatchWorkers:
         for slot in range(self.depth):
             w.free_q.put(slot)
         w.counters = self._ctx.Array("d", len(COUNTER_KEYS) + 2)
+        if w.conn is not None:
+            self._retired.append(w.conn)
+        w.conn, send = self._ctx.Pipe(duplex=False)
         w.proc = self._ctx.Process(
             target=_batch_main, name="selfdreamer-batches", daemon=True,
             args=(w.index, w.gen, self.store_root, self.capacity, self.batch, self.length, self.depth,
-                  self.seed + 7919 * w.index + 104729 * w.gen, w.free_q, self._ready, w.counters))
+                  self.seed + 7919 * w.index + 104729 * w.gen, w.free_q, send, w.counters))
         w.proc.start()
+        send.close()                       # the worker holds the only writer: its death is EOF here
 
     def _watch(self) -> None:
         while not self._stop.wait(1.0):
@@ -201,25 +208,49 @@ class BatchWorkers:
     def get(self, timeout: float) -> dict[str, np.ndarray] | None:
         end = time.monotonic() + timeout
         while True:
-            try:
-                msg = self._ready.get(timeout=max(0.0, end - time.monotonic()))
-            except (queue.Empty, EOFError, OSError):
-                return None
-            kind, index, gen = msg[:3]
             with self._lock:
-                w = self._workers[index]
-                if gen != w.gen:
-                    continue                                # from a worker that has since been restarted
-                if kind == "slots":
-                    names, layout = msg[3], msg[4]
-                    w.unmap()
-                    w.shms = [shared_memory.SharedMemory(name=n) for n in names]
-                    w.views = [slot_views(s.buf, layout) for s in w.shms]
+                for conn in self._retired:
+                    conn.close()
+                self._retired.clear()
+                conns = {w.conn: w for w in self._workers if w.conn is not None}
+            try:
+                ready = mpc.wait(list(conns), timeout=max(0.0, end - time.monotonic()))
+            except OSError:                                 # a pipe closed under us: look again
+                ready = []
+            if not ready:
+                if time.monotonic() >= end:
+                    return None
+                continue
+            for conn in ready:
+                w = conns[conn]
+                try:
+                    msg = conn.recv()
+                except (EOFError, OSError, ValueError, TypeError, AttributeError, IndexError) as exc:
+                    with self._lock:                        # the worker died, perhaps mid-message
+                        if w.conn is conn:
+                            w.conn = None
+                            self._retired.append(conn)
+                    log.debug("batch worker %d pipe closed: %r", w.index, exc)
                     continue
-                slot = msg[3]
-                out = {k: v.copy() for k, v in w.views[slot].items()}
-                w.free_q.put(slot)
-            return out
+                out = self._handle(w, msg)
+                if out is not None:
+                    return out
+
+    def _handle(self, w: _Worker, msg) -> dict[str, np.ndarray] | None:
+        kind, index, gen = msg[:3]
+        with self._lock:
+            if gen != w.gen or index != w.index:
+                return None                                 # from a worker that has since been restarted
+            if kind == "slots":
+                names, layout = msg[3], msg[4]
+                w.unmap()
+                w.shms = [shared_memory.SharedMemory(name=n) for n in names]
+                w.views = [slot_views(s.buf, layout) for s in w.shms]
+                return None
+            slot = msg[3]
+            out = {k: v.copy() for k, v in w.views[slot].items()}
+            w.free_q.put(slot)
+        return out
 
     def synced(self) -> bool:
         """True once every worker has brought the whole store (as it was at its start) into its replay."""
@@ -266,4 +297,7 @@ class BatchWorkers:
                 w.proc.join(1.0)
             w.free_q.cancel_join_thread()
             w.unmap()
-        self._ready.cancel_join_thread()
+            if w.conn is not None:
+                w.conn.close()
+        for conn in self._retired:
+            conn.close()
