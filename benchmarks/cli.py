@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     "weights": "selfdreamer.benchmarks.weights",           # weights bytes per publish, publish-to-swap latency
     "weights-fidelity": "selfdreamer.benchmarks.weights_fidelity",  # trained policy after float16/int8 vs float32
     "link-budget": "selfdreamer.benchmarks.link_budget",   # uplink/downlink bytes per env step vs raw
+    "startup": "selfdreamer.benchmarks.startup",             # the launcher: time to a live stack, Ctrl-C to exit
 }
 
 
