@@ -21,8 +21,8 @@ Memory: each batch worker holds a whole replay (kept frames only), so memory is
 `batch_workers x replay`; the learner's process holds none. One worker samples a paper-size batch
 (50 x 51) far faster than a GPU update consumes it, hence the default of 1.
 
-A worker that dies is restarted (its slots are re-created; batches announced by the dead one are
-ignored by generation number). Workers are spawned, import no torch, and exit when the cloud does.
+A worker that dies is restarted with new slots and a new pipe; whatever the dead one had announced
+is discarded with its pipe. Workers are spawned, import no torch, and exit when the cloud does.
 """
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ def slot_views(buf, layout) -> dict[str, np.ndarray]:
             for key, dtype, shape, offset in layout}
 
 
-def _batch_main(index: int, gen: int, store_root: str, capacity: int, batch: int, length: int,
+def _batch_main(index: int, store_root: str, capacity: int, batch: int, length: int,
                 depth: int, seed: int, free_q, conn, counters) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)           # the parent decides when workers end
     parent = os.getppid()
@@ -115,7 +115,7 @@ def _batch_main(index: int, gen: int, store_root: str, capacity: int, batch: int
                     shm = shared_memory.SharedMemory(create=True, size=slot_bytes(layout))
                     shms.append(shm)
                     views.append(slot_views(shm.buf, layout))
-                conn.send(("slots", index, gen, [s.name for s in shms], layout))
+                conn.send(("slots", [s.name for s in shms], layout))
             try:
                 slot = free_q.get(timeout=0.1)
             except queue.Empty:
@@ -129,7 +129,7 @@ def _batch_main(index: int, gen: int, store_root: str, capacity: int, batch: int
             sample_s += time.perf_counter() - t0
             with counters.get_lock():
                 counters[_SAMPLE_S] = sample_s
-            conn.send(("batch", index, gen, slot))
+            conn.send(("batch", slot))
     finally:
         done.set()
         views.clear()
@@ -191,7 +191,7 @@ class BatchWorkers:
         w.conn, send = self._ctx.Pipe(duplex=False)
         w.proc = self._ctx.Process(
             target=_batch_main, name="selfdreamer-batches", daemon=True,
-            args=(w.index, w.gen, self.store_root, self.capacity, self.batch, self.length, self.depth,
+            args=(w.index, self.store_root, self.capacity, self.batch, self.length, self.depth,
                   self.seed + 7919 * w.index + 104729 * w.gen, w.free_q, send, w.counters))
         w.proc.start()
         send.close()                       # the worker holds the only writer: its death is EOF here
@@ -225,29 +225,28 @@ class BatchWorkers:
                 w = conns[conn]
                 try:
                     msg = conn.recv()
-                except (EOFError, OSError, ValueError, TypeError, AttributeError, IndexError) as exc:
+                except (EOFError, OSError) as exc:
                     with self._lock:                        # the worker died, perhaps mid-message
                         if w.conn is conn:
                             w.conn = None
                             self._retired.append(conn)
                     log.debug("batch worker %d pipe closed: %r", w.index, exc)
                     continue
-                out = self._handle(w, msg)
+                out = self._handle(w, conn, msg)
                 if out is not None:
                     return out
 
-    def _handle(self, w: _Worker, msg) -> dict[str, np.ndarray] | None:
-        kind, index, gen = msg[:3]
+    def _handle(self, w: _Worker, conn, msg) -> dict[str, np.ndarray] | None:
         with self._lock:
-            if gen != w.gen or index != w.index:
-                return None                                 # from a worker that has since been restarted
-            if kind == "slots":
-                names, layout = msg[3], msg[4]
+            if w.conn is not conn:
+                return None                                 # sent by a worker that has since been replaced
+            if msg[0] == "slots":
+                names, layout = msg[1], msg[2]
                 w.unmap()
                 w.shms = [shared_memory.SharedMemory(name=n) for n in names]
                 w.views = [slot_views(s.buf, layout) for s in w.shms]
                 return None
-            slot = msg[3]
+            slot = msg[1]
             out = {k: v.copy() for k, v in w.views[slot].items()}
             w.free_q.put(slot)
         return out

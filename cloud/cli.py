@@ -76,10 +76,9 @@ def main(argv=None) -> int:
         cfg = build_config(args)
         from selfdreamer.protocol import keys
         keys.check_id("run_id", cfg.transport.run_id)
-        for name in ("workers", "batch_workers", "prefetch"):
-            if getattr(cfg.cloud, name) < (1 if name == "prefetch" else 0):
-                raise ValueError(f"cloud.{name}: must be >= {1 if name == 'prefetch' else 0}, "
-                                 f"got {getattr(cfg.cloud, name)}")
+        for name, least in (("workers", 0), ("batch_workers", 0), ("prefetch", 1)):
+            if getattr(cfg.cloud, name) < least:
+                raise ValueError(f"cloud.{name}: must be >= {least}, got {getattr(cfg.cloud, name)}")
         spec = session_spec(cfg)
     except (ConfigError, ValueError, TransportError) as exc:
         print(f"selfdreamer-cloud: {exc}", file=sys.stderr)

@@ -77,9 +77,6 @@ class LocalBatches:
     def counters(self) -> dict[str, int]:
         return self.replay.counters()
 
-    def pids(self) -> list[int]:
-        return []
-
     def stats(self) -> dict[str, float]:
         return {"batch_workers": 0.0, "batch_worker_restarts": 0.0}
 

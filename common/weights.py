@@ -16,13 +16,12 @@ import json
 import numpy as np
 import torch
 
-from selfdreamer.protocol.messages import SCALE_SUFFIX   # int8: "<name>:scale", float32 per row of "<name>"
+from selfdreamer.protocol.messages import SCALE_SUFFIX, WEIGHT_DTYPES as DTYPES   # SCALE_SUFFIX: int8 scales
 
 from .config.model import ModelConfig
 from .policy import Policy
 
 FORMAT = "selfdreamer-policy-v1"
-DTYPES = ("float16", "float32", "int8")
 
 
 class WeightsMismatch(ValueError):

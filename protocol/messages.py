@@ -363,7 +363,7 @@ SPECS = {
     PolicyWeights: (
         _RUN, ("version", Int(0, MAX_INT)), ("fingerprint", Text(MAX_NAME_LEN, 1, printable=True)),
         ("dtype", Choice(WEIGHT_DTYPES)), ("updates", Int(0, MAX_INT)),
-        ("env_steps", Int(0, MAX_INT)), ("tensors", ArrayMap(("float16", "float32", "int8"))),
+        ("env_steps", Int(0, MAX_INT)), ("tensors", ArrayMap(WEIGHT_DTYPES)),
     ),
     Ack: (
         _RUN, ("episode_id", Id()), ("chunk_index", Int(0, MAX_CHUNKS - 1)),

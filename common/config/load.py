@@ -10,6 +10,8 @@ from typing import Any, Iterable
 
 import yaml
 
+from selfdreamer.protocol.messages import WEIGHT_DTYPES
+
 from .presets import PRESETS
 from .schema import Config, ConfigError
 
@@ -170,8 +172,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"env.render: expected 'faithful' or 'fast', got {cfg.env.render!r}")
     if cfg.train.precision not in ("32", "bf16"):
         raise ConfigError(f"train.precision: expected '32' or 'bf16', got {cfg.train.precision!r}")
-    if cfg.cloud.weights_dtype not in ("float16", "float32", "int8"):
-        raise ConfigError(f"cloud.weights_dtype: expected float16, float32 or int8, got {cfg.cloud.weights_dtype!r}")
+    if cfg.cloud.weights_dtype not in WEIGHT_DTYPES:
+        raise ConfigError(f"cloud.weights_dtype: expected one of {WEIGHT_DTYPES}, got {cfg.cloud.weights_dtype!r}")
 
 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:
