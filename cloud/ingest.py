@@ -9,7 +9,10 @@ Two halves:
   acknowledged chunk survives a crash of this process.
 
 A chunk that can never be valid gets `rejected` with a reason naming the field (the edge then
-quarantines it). Overload answers the transport's `busy` error, which the edge retries.
+quarantines it). Overload answers the transport's `busy` error, which the edge retries: the
+workers' queue is full, or one edge is over its own share (fairness.py: at most
+cloud.edge_max_in_flight of its queries accepted and unanswered, at most cloud.edge_bytes_per_s
+with bursts of cloud.edge_burst_bytes), so that one flooding edge cannot starve the others.
 """
 from __future__ import annotations
 
@@ -23,6 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from selfdreamer.protocol import Ack, EpisodeChunk, ProtocolError, decode, encode, keys
+from selfdreamer.protocol.netvalues import BUSY
+
+from .fairness import RATE, EdgeLimiter
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +116,9 @@ class IngestCounters:
     stored: int = 0
     duplicates: int = 0
     rejected: int = 0
-    busy: int = 0
+    busy: int = 0                  # the workers' queue was full
+    busy_edge_in_flight: int = 0   # the edge had cloud.edge_max_in_flight unanswered (or the edge table was full)
+    busy_edge_rate: int = 0        # the edge's byte bucket (cloud.edge_bytes_per_s) was empty
     bytes_received: int = 0
     bytes_stored: int = 0
     policy_steps: int = 0
@@ -119,21 +127,26 @@ class IngestCounters:
     def as_dict(self) -> dict[str, float]:
         return {"ingest_requests": self.requests, "chunks_stored": self.stored,
                 "chunks_duplicate": self.duplicates, "chunks_rejected": self.rejected,
-                "ingest_busy": self.busy, "bytes_received": self.bytes_received,
+                "ingest_busy": self.busy, "ingest_busy_edge_in_flight": self.busy_edge_in_flight,
+                "ingest_busy_edge_rate": self.busy_edge_rate, "bytes_received": self.bytes_received,
                 "bytes_stored": self.bytes_stored, "policy_steps_stored": self.policy_steps}
 
 
 class IngestService:
     """The ingest queryable. `pool` has `submit(token, key_edge, raw) -> bool` and calls
-    `on_result(token, IngestResult)` from its own thread (see workers.py)."""
+    `on_result(token, IngestResult)` from its own thread (see workers.py). The `edge_*` limits are
+    those of CloudConfig (fairness.py); a negative one raises ValueError naming its key."""
 
     def __init__(self, transport, run_id: str, pool, *, queue_size: int = 256,
-                 max_bytes: int = 32 << 20, on_stored=None, pending_timeout_s: float = 120.0):
+                 max_bytes: int = 32 << 20, on_stored=None, pending_timeout_s: float = 120.0,
+                 edge_max_in_flight: int = 8, edge_bytes_per_s: float = 0.0, edge_burst_bytes: int = 64 << 20,
+                 edge_table_size: int = 4096, clock=time.monotonic):
+        self.fair = EdgeLimiter(edge_max_in_flight, edge_bytes_per_s, edge_burst_bytes, edge_table_size, clock)
         self.run_id, self.pool, self.max_bytes = run_id, pool, max_bytes
         self.on_stored = on_stored or (lambda result: None)
         self.pending_timeout_s = pending_timeout_s
         self.counters = IngestCounters()
-        self._pending: dict[int, tuple[object, float]] = {}
+        self._pending: dict[int, tuple[object, float, str]] = {}     # token -> (request, since, edge)
         self._tokens = itertools.count()
         self._lock = threading.Lock()
         self._last_log = 0.0
@@ -153,14 +166,25 @@ class IngestService:
             self._reply(req, IngestResult("rejected", f"oversized: {len(req.payload)} bytes > "
                                           f"cloud.max_chunk_bytes {self.max_bytes}", nbytes=len(req.payload)))
             return
+        why = self.fair.admit(key_edge, len(req.payload))
+        if why:                                     # over this edge's share: not stored, retried later
+            with self._lock:
+                if why == RATE:
+                    self.counters.busy_edge_rate += 1
+                else:                               # IN_FLIGHT, or the edge table full of busy edges
+                    self.counters.busy_edge_in_flight += 1
+            req.reply_error(BUSY)
+            self._expire()
+            return
         token = next(self._tokens)
         with self._lock:
-            self._pending[token] = (req, time.monotonic())
+            self._pending[token] = (req, time.monotonic(), key_edge)
         if not self.pool.submit(token, key_edge, req.payload):
             with self._lock:
                 self._pending.pop(token, None)
                 self.counters.busy += 1
-            req.reply_error(b"busy")
+            self.fair.release(key_edge)
+            req.reply_error(BUSY)
         self._expire()
 
     def _on_result(self, token: int, result: IngestResult) -> None:
@@ -168,6 +192,7 @@ class IngestService:
             entry = self._pending.pop(token, None)
         if entry is None:
             return                                  # expired: the edge has retried already
+        self.fair.release(entry[2])
         self._reply(entry[0], result)
 
     def _reply(self, req, result: IngestResult) -> None:
@@ -200,10 +225,11 @@ class IngestService:
     def _expire(self) -> None:
         now = time.monotonic()
         with self._lock:
-            old = [t for t, (_, since) in self._pending.items() if now - since > self.pending_timeout_s]
-            reqs = [self._pending.pop(t)[0] for t in old]
-        for req in reqs:
-            req.reply_error(b"busy")
+            old = [t for t, (_, since, _) in self._pending.items() if now - since > self.pending_timeout_s]
+            entries = [self._pending.pop(t) for t in old]
+        for req, _, edge in entries:
+            self.fair.release(edge)
+            req.reply_error(BUSY)
 
     def pending(self) -> int:
         with self._lock:
@@ -213,6 +239,7 @@ class IngestService:
         with self._lock:
             out = {k: float(v) for k, v in self.counters.as_dict().items()}
             out["ingest_pending"] = float(len(self._pending))
+        out["ingest_edges_tracked"] = float(len(self.fair))
         return out
 
     def close(self) -> None:

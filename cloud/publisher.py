@@ -19,10 +19,16 @@ in learner updates -- is measured by `lag()` and reported in metrics.jsonl.
 Broadcasts use DROP (a hung edge must never stall the learner); a missed version is fetched from
 `weights/latest`, which always answers the newest message. With no live edge nothing is broadcast
 (the queryable serves whoever joins).
+
+With a `signer` (protocol/signing.py; `--secure`) every message is signed, and an edge that holds
+the public key acts only on signed messages whose version is above the last it accepted, restarts
+included. So versions must only go up here too, also when the cloud crashes between checkpoints:
+`version_file` records the newest version published, and a restart continues above it.
 """
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -35,14 +41,16 @@ log = logging.getLogger(__name__)
 
 class WeightsPublisher:
     def __init__(self, transport, run_id: str, fingerprint: str, *, dtype: str = "float16",
-                 every: int = 100, budget: float = 1.0):
+                 every: int = 100, budget: float = 1.0, signer=None, version_file: str | None = None):
         if every < 1:
             raise ValueError(f"cloud.publish_every: must be >= 1, got {every}")
         if budget <= 0:
             raise ValueError(f"cloud.downlink_budget: must be > 0, got {budget}")
         self.transport, self.run_id, self.fingerprint = transport, run_id, fingerprint
         self.dtype, self.every, self.budget = dtype, every, budget
-        self.version = 0                        # 0: nothing published yet; the first publish is 1
+        self.signer, self.version_file = signer, version_file
+        self._floor = _read_version(version_file)   # newest version ever published under this logdir
+        self.version = self._floor              # 0: nothing published yet; the first publish is 1
         self.last_updates = -1
         self.published_bytes = 0                # sum of message sizes (what each edge receives)
         self.latest_bytes = 0                   # bytes served by the latest queryable
@@ -88,7 +96,11 @@ class WeightsPublisher:
         msg = PolicyWeights(run_id=self.run_id, version=self.version + 1, fingerprint=self.fingerprint,
                             dtype=self.dtype, updates=int(updates), env_steps=int(env_steps), tensors=tensors)
         data = encode(msg)
+        if self.signer is not None:
+            data = self.signer.sign(data)
         self.encode_s += time.perf_counter() - t0
+        if self.version_file:
+            _write_version(self.version_file, msg.version)   # before anyone can have seen it
         with self._lock:
             self.version = msg.version
             self._latest = data
@@ -130,10 +142,31 @@ class WeightsPublisher:
 
     def load_state_dict(self, state: dict) -> None:
         with self._lock:
-            self.version, self.last_updates = int(state["version"]), int(state["last_updates"])
+            # a crash after the checkpoint may have published newer versions: never go back below them
+            self.version = max(int(state["version"]), self._floor)
+            self.last_updates = int(state["last_updates"])
             self.published_bytes, self.latest_bytes = int(state["published_bytes"]), int(state["latest_bytes"])
             self.publishes, self.last_size = int(state["publishes"]), int(state["last_size"])
             self._updates_of = OrderedDict((int(k), int(v)) for k, v in state["updates_of"].items())
 
     def close(self) -> None:
         self._handle.close()
+
+
+def _read_version(path: str | None) -> int:
+    if not path or not os.path.exists(path):
+        return 0
+    try:
+        with open(path) as fh:
+            return max(0, int(fh.read().strip() or 0))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot read the last published weights version: {exc}") from None
+
+
+def _write_version(path: str, version: int) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
+        fh.write(f"{version}\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)

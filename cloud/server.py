@@ -67,6 +67,10 @@ METRICS_FIELDS = {
     "chunks_duplicate": "chunks acknowledged as duplicates (already stored; a retry after a lost ack)",
     "chunks_rejected": "chunks rejected (undecodable, wrong run/task/edge/shape, oversized)",
     "ingest_busy": "ingest queries answered 'busy' (queue full; the edge retries)",
+    "ingest_busy_edge_in_flight": "'busy' answers: the edge had cloud.edge_max_in_flight unanswered "
+                                  "(or the edge table was all busy)",
+    "ingest_busy_edge_rate": "'busy' answers: the edge was over cloud.edge_bytes_per_s (burst spent)",
+    "ingest_edges_tracked": "edges the per-edge limits track now (at most cloud.edge_table_size)",
     "ingest_pending": "ingest queries waiting for a worker now",
     "bytes_received": "payload bytes of every ingest query (rejected and retried ones included)",
     "bytes_stored": "bytes of the chunks stored (what the edges' uplinks cost)",
@@ -124,8 +128,9 @@ METRICS_FIELDS = {
 
 class CloudServer:
     def __init__(self, cfg, transport, logdir: str, device: str, workers: int, stop: threading.Event,
-                 deadline_s: float = 0.0):
+                 deadline_s: float = 0.0, signer=None):
         self.cfg, self.net, self.logdir, self.device, self.stop = cfg, transport, logdir, device, stop
+        self.signer = signer                  # protocol.signing.Signer of --secure: weights are signed
         self.run_id = cfg.transport.run_id
         self.t0 = time.monotonic()
         self.deadline = self.t0 + deadline_s if deadline_s > 0 else float("inf")
@@ -161,7 +166,11 @@ class CloudServer:
         self._last_ckpt_updates, self._last_ckpt_time = 0, time.monotonic()
         self._restore()
         self.ingest = IngestService(transport, self.run_id, self.pool, queue_size=cfg.cloud.ingest_queue,
-                                    max_bytes=cfg.cloud.max_chunk_bytes, on_stored=self._on_stored)
+                                    max_bytes=cfg.cloud.max_chunk_bytes, on_stored=self._on_stored,
+                                    edge_max_in_flight=cfg.cloud.edge_max_in_flight,
+                                    edge_bytes_per_s=cfg.cloud.edge_bytes_per_s,
+                                    edge_burst_bytes=cfg.cloud.edge_burst_bytes,
+                                    edge_table_size=cfg.cloud.edge_table_size)
         transport.watch_alive(keys.alive_all(self.run_id), self._on_alive)
         transport.subscribe(keys.edge_stats_all(self.run_id), self._on_edge_stats, queue_size=256)
         transport.subscribe(keys.eval_result_all(self.run_id), self.eval.on_result, queue_size=64)
@@ -247,7 +256,9 @@ class CloudServer:
         self.learner = Learner(self.cfg, action_dim, device=self.device)
         fp = fingerprint(self.cfg.model, action_dim)
         self.publisher = WeightsPublisher(self.net, self.run_id, fp, dtype=self.cfg.cloud.weights_dtype,
-                                          every=self.cfg.cloud.publish_every, budget=self.cfg.cloud.downlink_budget)
+                                          every=self.cfg.cloud.publish_every, budget=self.cfg.cloud.downlink_budget,
+                                          signer=self.signer,
+                                          version_file=os.path.join(self.logdir, "weights-version"))
         log.info("learner built: algo %s, action_dim %d, device %s, fingerprint %s",
                  self.cfg.agent.algo, action_dim, self.device, fp)
 
@@ -367,6 +378,9 @@ class CloudServer:
                "chunks_stored": ing["chunks_stored"],
                "chunks_duplicate": ing["chunks_duplicate"], "chunks_rejected": ing["chunks_rejected"],
                "ingest_busy": ing["ingest_busy"], "ingest_pending": ing["ingest_pending"],
+               "ingest_busy_edge_in_flight": ing["ingest_busy_edge_in_flight"],
+               "ingest_busy_edge_rate": ing["ingest_busy_edge_rate"],
+               "ingest_edges_tracked": ing["ingest_edges_tracked"],
                "bytes_received": ing["bytes_received"], "bytes_stored": ing["bytes_stored"],
                "uplink_bytes_per_edge": store["bytes"] / seen,
                "replay_steps": rc["steps"], "replay_frames": rc["frames"], "replay_bytes": rc["bytes"],

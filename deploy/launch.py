@@ -1,6 +1,8 @@
 """`selfdreamer-launch`: the compose file's services as local processes, like `docker compose up`.
 
     selfdreamer-launch [COMPOSE] [--scale edge=3] [--logdir runs/local] [-e SD_TASK=reacher_easy]
+    selfdreamer-launch --secure DIR [--scale edge=3]      the same with mTLS, access control and
+                                                         signed weights (deploy/compose.secure.yaml)
     selfdreamer-launch status [--logdir DIR] [--json]      what the running launcher runs
     selfdreamer-launch config [COMPOSE] [--scale ...]      the processes it would start, and exit
     selfdreamer-launch probe ENDPOINT --alive cloud        exit 0 iff that liveliness token exists
@@ -33,6 +35,7 @@ from .progress import clock, format_progress
 from .supervisor import STATE_FILE, Supervisor
 
 DEFAULT_COMPOSE = Path(__file__).resolve().parent / "compose.yaml"
+SECURE_COMPOSE = DEFAULT_COMPOSE.with_name("compose.secure.yaml")
 SUBCOMMANDS = ("up", "status", "config", "probe")
 
 
@@ -54,7 +57,10 @@ def _env(text: str) -> tuple[str, str]:
 def up_parser(prog: str = "selfdreamer-launch") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="Run the compose file's services as local processes.",
                                 epilog="Other commands: status, config, probe (each with --help).")
-    p.add_argument("compose", nargs="?", default=str(DEFAULT_COMPOSE), help="compose file (default: %(default)s)")
+    p.add_argument("compose", nargs="?", default=None,
+                   help=f"compose file (default: {DEFAULT_COMPOSE}, or {SECURE_COMPOSE.name} with --secure)")
+    p.add_argument("--secure", metavar="DIR", help="identities from `selfdreamer-secure init` (created with "
+                   "edges edge-1..edge-N when DIR does not exist): sets SD_SECURE for the compose file")
     p.add_argument("--scale", action="append", type=_scale, default=[], metavar="SERVICE=N",
                    help="replicas of a service (overrides deploy.replicas); repeatable")
     p.add_argument("--logdir", default=os.environ.get("SD_LOGDIR", "runs/local"),
@@ -72,7 +78,30 @@ def environment(args) -> dict[str, str]:
     env = dict(os.environ)
     env.update(dict(args.env))
     env["SD_LOGDIR"] = str(Path(args.logdir).resolve())
+    if args.secure:
+        env["SD_SECURE"] = str(Path(args.secure).resolve())
+    if args.compose is None:
+        args.compose = str(SECURE_COMPOSE if env.get("SD_SECURE") else DEFAULT_COMPOSE)
     return env
+
+
+def ensure_identities(args, project) -> None:
+    """--secure DIR that does not exist yet: one identity per edge replica (edge-1..edge-N) and a
+    cloud certificate for the names the services dial (localhost, 127.0.0.1, and `cloud` in Docker)."""
+    if not args.secure:
+        return
+    edges = [project.services["edge"].instance(i) for i in range(1, project.services["edge"].replicas + 1)] \
+        if "edge" in project.services else []
+    if (Path(args.secure) / "ca.pem").exists():
+        missing = [e for e in edges if not (Path(args.secure) / "edges" / e).is_dir()]
+        if missing:
+            raise ComposeError(f"--secure: {args.secure} has no identity for {', '.join(missing)}; add it with "
+                               f"`selfdreamer-secure add-edge {args.secure} {missing[0]}`")
+        return
+    from .secure.cli import main as secure_main
+    argv = ["init", args.secure, "--host", "localhost", "--host", "127.0.0.1", "--host", "cloud"]
+    if secure_main(argv + (["--edges", ",".join(edges)] if edges else [])) != 0:
+        raise ComposeError(f"--secure: could not create the identities in {args.secure}")
 
 
 # ------------------------------------------------------------------------------------ up
@@ -93,7 +122,7 @@ class Watcher:
             from .statsfeed import StatsFeed      # the zenoh client only when following a run
             self.state = RunState(self.run)
             self.feed = StatsFeed(self.endpoint, self.run, self.state, record=logdir / "stats.jsonl",
-                                  name="launcher").start()
+                                  name="launcher", secure=ext.get("secure", "")).start()
         sup.extra_state.update({"dashboard": self.dashboard, "endpoint": self.endpoint, "run": self.run})
 
     def tick(self, sup: Supervisor) -> None:
@@ -148,7 +177,9 @@ class Watcher:
 def cmd_up(argv: list[str]) -> int:
     args = up_parser().parse_args(argv)
     try:
-        project = load_project(args.compose, environ=environment(args), scale=dict(args.scale))
+        env = environment(args)             # also picks the compose file (--secure: the secure variant)
+        project = load_project(args.compose, environ=env, scale=dict(args.scale))
+        ensure_identities(args, project)
     except ComposeError as exc:
         print(f"selfdreamer-launch: {exc}", file=sys.stderr)
         return 2
@@ -242,7 +273,8 @@ def cmd_config(argv: list[str]) -> int:
     p.description = "Print the local processes the launcher would start, in start order."
     args = p.parse_args(argv)
     try:
-        project = load_project(args.compose, environ=environment(args), scale=dict(args.scale))
+        env = environment(args)             # also picks the compose file (--secure: the secure variant)
+        project = load_project(args.compose, environ=env, scale=dict(args.scale))
     except ComposeError as exc:
         print(f"selfdreamer-launch: {exc}", file=sys.stderr)
         return 2
@@ -264,7 +296,9 @@ def probe_parser() -> argparse.ArgumentParser:
                                 description="Exit 0 iff the named processes' liveliness tokens are visible "
                                             "(the compose healthcheck of the cloud).")
     p.add_argument("endpoint", help="a Zenoh router, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--run", default="default")
+    p.add_argument("--run-id", "--run", dest="run", default="default")
+    p.add_argument("--secure", metavar="DIR", default="", help="an identity folder of `selfdreamer-secure` "
+                   "(DIR/dashboard, or DIR/cloud inside the cloud's container)")
     p.add_argument("--alive", action="append", default=[], metavar="WHO", help="e.g. cloud; repeatable")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds for connecting and for the query")
     return p
@@ -273,7 +307,7 @@ def probe_parser() -> argparse.ArgumentParser:
 def cmd_probe(argv: list[str]) -> int:
     args = probe_parser().parse_args(argv)
     from .probe import probe
-    ok, message = probe(args.endpoint, args.run, args.alive or ["cloud"], args.timeout)
+    ok, message = probe(args.endpoint, args.run, args.alive or ["cloud"], args.timeout, secure=args.secure)
     print(message)
     return 0 if ok else 1
 

@@ -10,10 +10,16 @@ from __future__ import annotations
 from selfdreamer.protocol import keys
 from selfdreamer.protocol.transport import SessionSpec, Transport, TransportError
 
+from .statsfeed import secure_kwargs
 
-def probe(endpoint: str, run: str, who: list[str], timeout: float = 3.0) -> tuple[bool, str]:
+
+def probe(endpoint: str, run: str, who: list[str], timeout: float = 3.0, secure: str = "") -> tuple[bool, str]:
     wanted = {keys.alive(run, w): w for w in who}
-    spec = SessionSpec(mode="client", connect=(endpoint,), open_timeout_s=timeout)
+    try:
+        spec = SessionSpec(mode="client", connect=(endpoint,), open_timeout_s=timeout,
+                           **secure_kwargs(secure, endpoint))
+    except (TransportError, ValueError) as exc:
+        return False, f"probe: {exc}"
     try:
         with Transport.open(spec) as net:
             seen = set(net.alive(keys.alive_all(run), timeout=timeout))

@@ -5,6 +5,10 @@
 Use it when the router runs apart from the cloud: `selfdreamer-cloud --connect tcp/HOST:7447` and
 `selfdreamer-edge --server tcp/HOST:7447`. Several routers joined with --connect form a mesh.
 SIGTERM/SIGINT close the session cleanly.
+
+`--secure DIR/cloud` (from `selfdreamer-secure init`): mTLS with the cloud's certificate and the
+access control generated from the identities in DIR/cloud (default deny, protocol/acl.py); every
+endpoint must be tls/ or quic/. The cloud then joins with `--connect tls/HOST:7447 --secure DIR/cloud`.
 """
 from __future__ import annotations
 
@@ -28,15 +32,19 @@ def main(argv=None) -> int:
     ap.add_argument("--tls-certificate", default="", help="PEM: this router's certificate (tls/quic --listen)")
     ap.add_argument("--tls-private-key", default="", help="PEM: its private key")
     ap.add_argument("--tls-mtls", action="store_true", help="accept only clients with a CA-signed certificate")
+    ap.add_argument("--secure", metavar="DIR", default="", help="the cloud's identity folder (DIR/cloud): mTLS "
+                    "and access control from its identities; replaces the --tls-* options")
     ap.add_argument("--deadline", type=float, default=0.0, help="exit after this many seconds (0 = never)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s router: %(message)s")
     try:
+        tls = dict(tls_root_ca=args.tls_root_ca, tls_certificate=args.tls_certificate,
+                   tls_private_key=args.tls_private_key, tls_mtls=args.tls_mtls)
+        if args.secure:
+            tls = secure_settings(args.secure, [*args.listen, *args.connect], [k for k, v in tls.items() if v])
         spec = SessionSpec(mode="router", listen=tuple(args.listen), connect=tuple(args.connect),
-                           shared_memory=args.shared_memory, max_message_bytes=args.max_message_bytes,
-                           tls_root_ca=args.tls_root_ca, tls_certificate=args.tls_certificate,
-                           tls_private_key=args.tls_private_key, tls_mtls=args.tls_mtls)
-    except TransportError as exc:
+                           shared_memory=args.shared_memory, max_message_bytes=args.max_message_bytes, **tls)
+    except (TransportError, ValueError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -48,6 +56,22 @@ def main(argv=None) -> int:
         while not stop.is_set() and time.monotonic() < end:
             stop.wait(0.5)
     return 0
+
+
+def secure_settings(folder: str, endpoints: list[str], tls_given: list[str]) -> dict:
+    """SessionSpec settings of --secure: the cloud identity's mTLS and the generated access control."""
+    import json
+    from selfdreamer.common.config.net import check_secure_endpoints, identity_kwargs
+    from selfdreamer.common.identity import load_identity
+    from selfdreamer.protocol.acl import access_control
+    if tls_given:
+        raise ValueError(f"--secure replaces the --tls-* options; remove --{tls_given[0].replace('_', '-')}")
+    ident = load_identity(folder)
+    if ident.role != "cloud":
+        raise ValueError(f"--secure: {folder} holds the {ident.role} identity {ident.name!r}; "
+                         "the router needs DIR/cloud")
+    check_secure_endpoints("--listen/--connect", endpoints)
+    return {**identity_kwargs(ident), "access_control": json.dumps(access_control(ident.edges, ident.readers))}
 
 
 if __name__ == "__main__":

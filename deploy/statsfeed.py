@@ -25,10 +25,21 @@ from .dashboard.state import RunState
 log = logging.getLogger(__name__)
 
 
+def secure_kwargs(folder: str, endpoint: str) -> dict:
+    """SessionSpec settings for an observer's --secure folder (DIR/dashboard); {} without one."""
+    if not folder:
+        return {}
+    from selfdreamer.common.config.net import check_secure_endpoints, identity_kwargs
+    from selfdreamer.common.identity import load_identity
+    check_secure_endpoints("--connect", [endpoint])
+    return identity_kwargs(load_identity(folder))
+
+
 class StatsFeed:
     def __init__(self, endpoint: str, run: str, state: RunState, record: str | Path | None = None,
-                 name: str = "dashboard"):
+                 name: str = "dashboard", secure: str = ""):
         self.endpoint, self.run, self.state, self.name = endpoint, run, state, name
+        self._tls = secure_kwargs(secure, endpoint)      # checked now: a bad folder fails at start
         self.record = Path(record) if record else None
         self.bad = 0
         self.error: str | None = None
@@ -46,7 +57,7 @@ class StatsFeed:
         self._thread.join(timeout)
 
     def _main(self) -> None:
-        spec = SessionSpec(mode="client", connect=(self.endpoint,), open_timeout_s=10 ** 9)
+        spec = SessionSpec(mode="client", connect=(self.endpoint,), open_timeout_s=10 ** 9, **self._tls)
         try:
             self.state.set_connected(False, f"connecting to {self.endpoint}")
             with Transport.open(spec, stop=self._stop) as net:

@@ -3,7 +3,7 @@
     selfdreamer-edge --server tcp/HOST:PORT [--task cheetah_run] [--mask-period 2] [--edge-id ID]
                      [--seed S] [--episodes N] [--outbox DIR] [--background DIR] [--preset P]
                      [--config FILE] [--set key=value ...] [--run-id ID] [--deadline S]
-                     [--summary FILE]
+                     [--summary FILE] [--secure DIR/edges/<edge-id>]
 
 The model architecture comes from the same --preset/--config/--set as the cloud's: the edge
 builds its Policy from it and checks every weights message's fingerprint against its own, so a
@@ -15,6 +15,11 @@ itself; chunks wait in the outbox meanwhile. Useful settings (--set): edge.step_
 device's control rate), edge.max_cloud_lag (pause between episodes while the learner owes more
 updates than this, keeping the train ratio in wall-clock time), edge.in_flight, edge.chunk_steps,
 edge.outbox_max_bytes (back-pressure bound), edge.stats_every_s.
+
+--secure DIR/edges/<edge-id> (a folder made by `selfdreamer-secure`): mTLS with the edge's
+certificate, whose common name is the edge id (a different --edge-id is refused), a tls/ or quic/
+--server, and only weights signed by the cloud's key (DIR/.../weights-verify.pem) with versions
+above the last accepted one (kept in <outbox>/weights-version.json) are acted on.
 
 Exit status: 0 when done (with --episodes N: all N training episodes acknowledged), 1 when the
 deadline passed or a signal stopped it first (the reason is printed), 2 for a usage or config error,
@@ -39,7 +44,7 @@ import zlib
 import numpy as np
 
 from selfdreamer.common.config import ConfigError, load_config
-from selfdreamer.common.config.net import session_kwargs
+from selfdreamer.common.config.net import check_secure_endpoints, session_kwargs
 from selfdreamer.protocol import EdgeStats, EvalRequest, EvalResult, ProtocolError, decode, encode, keys
 from selfdreamer.protocol.session import SessionSpec, TransportError
 
@@ -65,6 +70,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--run-id", help="run id (transport.run_id); must match the cloud's")
     ap.add_argument("--deadline", type=float, help="give up after this many seconds (edge.deadline_s)")
     ap.add_argument("--summary", help="write the final counters here as JSON")
+    ap.add_argument("--secure", metavar="DIR", help="this edge's identity folder from `selfdreamer-secure` "
+                    "(DIR/edges/<edge-id>): mTLS, edge id from the certificate, signed weights only")
     ap.add_argument("--log-level", default="INFO")
     return ap.parse_args(argv)
 
@@ -80,15 +87,29 @@ def _seed(text: str):
 
 def build_config(args):
     over = list(args.set)
-    if args.seed == "auto":   # replicas of one compose service share a command line but not an id
-        args.seed = zlib.crc32((args.edge_id or default_edge_id()).encode()) % (1 << 31)
     flag = {"env.task": args.task, "env.mask_period": args.mask_period, "edge.edge_id": args.edge_id,
             "edge.server": args.server, "edge.episodes": args.episodes, "edge.outbox": args.outbox,
-            "train.seed": args.seed, "transport.run_id": args.run_id, "edge.deadline_s": args.deadline}
+            "train.seed": None if args.seed == "auto" else args.seed, "transport.run_id": args.run_id,
+            "edge.deadline_s": args.deadline,
+            "transport.secure": args.secure}
     over += [f"{k}={v}" for k, v in flag.items() if v is not None]
     if args.background:
         over += ["env.natural_background=true", f"env.background_dir={args.background}"]
     return load_config(args.preset, file=args.config, overrides=over)
+
+
+def load_edge_identity(cfg):
+    """--secure: the edge's identity; its certificate's common name is the edge id."""
+    from selfdreamer.common.identity import load_identity
+    ident = load_identity(cfg.transport.secure)
+    if ident.role != "edge":
+        raise ValueError(f"transport.secure: {cfg.transport.secure} holds the {ident.role} identity "
+                         f"{ident.name!r}; an edge needs DIR/edges/<edge-id>")
+    if cfg.edge.edge_id and cfg.edge.edge_id != ident.name:
+        raise ValueError(f"edge.edge_id: {cfg.edge.edge_id!r} differs from the certificate's common name "
+                         f"{ident.name!r} ({ident.cert}); leave --edge-id out with --secure")
+    check_secure_endpoints("edge.server", [cfg.edge.server])
+    return ident
 
 
 def default_edge_id() -> str:
@@ -99,7 +120,7 @@ def default_edge_id() -> str:
 class EdgeProcess:
     """The edge's parts wired together; `run()` returns the exit status."""
 
-    def __init__(self, cfg, net, stop: threading.Event):
+    def __init__(self, cfg, net, stop: threading.Event, identity=None):
         from selfdreamer.common.policy import Policy
         from selfdreamer.common.weights import fingerprint
         from .actor import Actor, item_ids
@@ -122,8 +143,14 @@ class EdgeProcess:
                                                 % 1_000_003, eval=True)
         action_dim = self.env.action_dim
         fp = fingerprint(cfg.model, action_dim)
+        verifier = state_file = None
+        if identity is not None:                          # --secure: signed weights, versions only go up
+            from selfdreamer.protocol.signing import Verifier, load_verify_key
+            verifier = Verifier(load_verify_key(identity.verify_key))
+            state_file = os.path.join(outdir, "weights-version.json")
         self.weights = WeightsReceiver(net, self.run_id, lambda: Policy(cfg.model, action_dim).eval(), fp,
-                                       stale_after_s=max(2.0, 3 * cfg.cloud.stats_every_s))
+                                       stale_after_s=max(2.0, 3 * cfg.cloud.stats_every_s),
+                                       verifier=verifier, state_file=state_file)
         meta = EpisodeMeta(self.run_id, self.edge_id, self.env.task, self.env.period, self.env.phase)
         self.actor = Actor(self.env, self.weights, self.outbox, meta, e.chunk_steps, seed=cfg.train.seed,
                            step_hz=e.step_hz)
@@ -303,13 +330,17 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = build_config(args)
+        ident = load_edge_identity(cfg) if cfg.transport.secure else None
         if not cfg.edge.edge_id:
             from selfdreamer.common.config import replace_path
-            cfg = replace_path(cfg, "edge.edge_id", default_edge_id())
+            cfg = replace_path(cfg, "edge.edge_id", ident.name if ident else default_edge_id())
         keys.check_id("edge_id", cfg.edge.edge_id)
         keys.check_id("run_id", cfg.transport.run_id)
+        if args.seed == "auto":   # replicas of one compose service share a command line but not an id
+            from selfdreamer.common.config import replace_path
+            cfg = replace_path(cfg, "train.seed", zlib.crc32(cfg.edge.edge_id.encode()) % (1 << 31))
         # peer mode without a listener: open() never waits for the router, reconnects on its own
-        spec = SessionSpec(mode="peer", connect=(cfg.edge.server,), **session_kwargs(cfg.transport))
+        spec = SessionSpec(mode="peer", connect=(cfg.edge.server,), **session_kwargs(cfg.transport, ident))
     except (ConfigError, ProtocolError, ValueError, TransportError) as exc:
         print(f"selfdreamer-edge: {exc}", file=sys.stderr)
         return 2
@@ -323,7 +354,7 @@ def main(argv=None) -> int:
     status, edge = 1, None
     try:
         with Transport.open(spec, stop) as net:
-            edge = EdgeProcess(cfg, net, stop)
+            edge = EdgeProcess(cfg, net, stop, identity=ident)
             try:
                 edge.start()
                 status = edge.run()

@@ -13,10 +13,19 @@ subscriber's thread. The control loop only swaps two references, and only when t
 being written (a non-blocking lock), so a swap costs nothing and a slow load delays nothing.
 A wrong architecture fingerprint is refused with a clear error and counted; the edge keeps acting
 with what it has.
+
+With a `verifier` (protocol/signing.py; the edge's --secure folder holds the cloud's public key)
+every message's Ed25519 signature is checked first, before any tensor is decoded: a forged,
+truncated or unsigned message is refused and counted (`weights_rejected_signature`). Versions only
+go up: with `state_file` the last accepted version is kept on disk (next to the outbox), so a
+replayed old message cannot move the edge back, restarts included; the version it had is accepted
+again after a restart (the cloud's `latest` answers it).
 """
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
 import time
 from typing import Callable
@@ -29,8 +38,11 @@ log = logging.getLogger(__name__)
 
 class WeightsReceiver:
     def __init__(self, transport, run_id: str, make_policy: Callable[[], object], fingerprint: str,
-                 *, stale_after_s: float = 5.0, query_timeout: float = 10.0):
+                 *, stale_after_s: float = 5.0, query_timeout: float = 10.0, verifier=None,
+                 state_file: str | None = None):
         self.transport, self.run_id = transport, run_id
+        self.verifier, self.state_file = verifier, state_file
+        self._floor = _read_floor(state_file, run_id)   # never accept a version below this
         self.fingerprint = fingerprint
         self.stale_after_s, self.query_timeout = stale_after_s, query_timeout
         self._make_policy = make_policy
@@ -46,7 +58,9 @@ class WeightsReceiver:
         self._stop = threading.Event()
         self._fetch_now = threading.Event()
         self.counters = {"weights_bytes": 0, "weights_messages": 0, "weights_loaded": 0, "swaps": 0,
-                         "weights_refused": 0, "weights_bad": 0, "weights_stale": 0, "latest_queries": 0}
+                         "weights_refused": 0, "weights_bad": 0, "weights_stale": 0, "latest_queries": 0,
+                         "weights_rejected_signature": 0}
+        self._last_refusal = 0.0
         self.swap_log: list[tuple[int, float]] = []     # (version, time.time() of the swap)
         self._lock = threading.Lock()
         self._thread = None
@@ -77,7 +91,14 @@ class WeightsReceiver:
         self.offer(msg.payload)
 
     def offer(self, data: bytes) -> bool:
-        """Decode and load one encoded PolicyWeights; True if it became the next version."""
+        """Verify, decode and load one encoded PolicyWeights; True if it became the next version."""
+        if self.verifier is not None:
+            try:
+                self.verifier.verify(data)            # before anything of the payload is decoded
+            except ProtocolError as exc:
+                self._count(weights_rejected_signature=1)
+                self._refusal(f"refusing a weights message ({len(data)} bytes): {exc}")
+                return False
         try:
             weights = decode(data, expect=PolicyWeights)
         except ProtocolError as exc:
@@ -90,6 +111,12 @@ class WeightsReceiver:
             return False
         if weights.version <= self._loaded_version:
             self._count(weights_stale=1)
+            return False
+        if weights.version < self._floor:
+            self._count(weights_stale=1)
+            self._refusal(f"refusing weights version {weights.version}: this edge already acted with version "
+                          f"{self._floor} of run {self.run_id!r} (recorded in {self.state_file}); versions only "
+                          "go up. If the cloud started this run over, delete that file")
             return False
         if weights.fingerprint != self.fingerprint:
             self._count(weights_refused=1)
@@ -108,8 +135,18 @@ class WeightsReceiver:
                 return False
             self._loaded_version = weights.version
             self._ready = (self._standby, weights.version, weights.updates, time.time())
+        if self.state_file and weights.version > self._floor:
+            self._floor = weights.version
+            _write_floor(self.state_file, self.run_id, weights.version)
         self._count(weights_loaded=1)
         return True
+
+    def _refusal(self, text: str) -> None:
+        now = time.monotonic()                  # a flood of forgeries must not flood the log
+        if now - self._last_refusal >= 1.0:
+            self._last_refusal = now
+            log.error("%s (%d refused for their signature so far)", text,
+                      self.counters["weights_rejected_signature"])
 
     def _on_cloud_stats(self, msg) -> None:
         try:
@@ -173,3 +210,28 @@ class WeightsReceiver:
             out = {k: float(v) for k, v in self.counters.items()}
         out["policy_version"] = float(self.version)
         return out
+
+
+def _read_floor(path: str | None, run_id: str) -> int:
+    """The last version accepted in this run (-1: none); a file of another run does not count."""
+    if not path or not os.path.exists(path):
+        return -1
+    try:
+        with open(path) as fh:
+            state = json.load(fh)
+        return int(state["version"]) if state.get("run_id") == run_id else -1
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: unreadable record of the last accepted weights version ({exc}); "
+                         "delete it to accept any version") from None
+
+
+def _write_floor(path: str, run_id: str, version: int) -> None:
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "w") as fh:
+            json.dump({"run_id": run_id, "version": int(version)}, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:                      # the weights are loaded; only the record is missing
+        log.error("could not record weights version %d in %s: %s", version, path, exc)

@@ -4,12 +4,14 @@
     magic version kind flags              one zstd frame of the body:
     payload_len body_len header_len crc     header (msgpack map, header_len bytes), zero pad to 8,
                                             array buffers, each zero-padded to a multiple of 8
+    [signature (64 bytes): only with flags bit 1, only on PolicyWeights; see signing.py]
 
 protocol/README.md is the normative description; this file implements it. decode() trusts
 nothing: every length is checked against a fixed cap before anything is allocated for it, the
 checksum is verified before decompression, the zstd frame may not expand past the declared body
-length, msgpack is unpacked with limits, and the message is re-validated field by field.
-Decoded arrays are read-only views into the decompressed body (no copy).
+length, msgpack is unpacked with limits (and no repeated map key), and the message is re-validated
+field by field. Decoded arrays are read-only views into the decompressed body (no copy). decode()
+reads a signed message but never verifies its signature: that is signing.Verifier's job.
 """
 import math
 import struct
@@ -27,6 +29,10 @@ from .messages import SPECS, KINDS, TYPES, Array, ArrayMap
 MAGIC = b"SDRM"
 VERSION = 1
 FLAG_ZSTD = 0x01              # bit 0: the payload is one zstd frame (always set in version 1)
+FLAG_SIGNED = 0x02            # bit 1: an Ed25519 signature follows the payload (signing.py)
+SIGNATURE_SIZE = 64           # Ed25519 (RFC 8032); not counted in payload_len, not in the crc
+SIGNED_FLAGS = FLAG_ZSTD | FLAG_SIGNED   # 0x03, allowed for SIGNED_TYPE only
+SIGNED_TYPE = messages.PolicyWeights   # only what an edge loads and runs is signed
 ENVELOPE = struct.Struct("<4sHBBIIII")
 ENVELOPE_SIZE = ENVELOPE.size  # 24
 CRC_OFFSET = 20               # the crc covers envelope bytes [0, 20) and then the payload
@@ -125,19 +131,25 @@ def pack_envelope(kind: int, flags: int, body_len: int, header_len: int, payload
 def decode(data, expect=None):
     """Parse and validate one message. Raises ProtocolError, and only that, on any bad input.
 
-    ``expect``: a message class; a message of another kind is refused."""
+    ``expect``: a message class; a message of another kind is refused. A signed PolicyWeights is
+    read like an unsigned one; its signature is NOT verified here (signing.Verifier does that)."""
     if expect is not None and not (isinstance(expect, type) and expect in KINDS):
         raise ProtocolError("expect", f"{short(expect)} is not a protocol message type")
+    cls, body_len, header_len, payload = _open_envelope(byte_view(data), expect)
+    body = _decompress(payload, body_len)
+    header = _unpack_header(body[:header_len])
+    raw = _fields(cls, header, body, header_len)
+    return cls(**messages.validate(cls(**raw)))
+
+
+def byte_view(data) -> memoryview:
+    """``data`` as a flat memoryview of bytes, copied only when it is strided or typed."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError("data", f"expected bytes, got {type(data).__name__}")
     data = memoryview(data)
     if not data.c_contiguous or data.ndim != 1 or data.format not in ("B", "b", "c"):
         data = memoryview(data.tobytes())   # e.g. a strided or typed view: one flat copy
-    cls, body_len, header_len, payload = _open_envelope(data, expect)
-    body = _decompress(payload, body_len)
-    header = _unpack_header(body[:header_len])
-    raw = _fields(cls, header, body, header_len)
-    return cls(**messages.validate(cls(**raw)))
+    return data
 
 
 def _open_envelope(data: memoryview, expect):
@@ -150,10 +162,11 @@ def _open_envelope(data: memoryview, expect):
         raise ProtocolError("version", f"{version}: this decoder reads format version {VERSION} only")
     if payload_len > MAX_PAYLOAD_BYTES:
         raise ProtocolError("payload_len", f"{payload_len} exceeds MAX_PAYLOAD_BYTES {MAX_PAYLOAD_BYTES}")
-    if payload_len != len(data) - ENVELOPE_SIZE:
-        raise ProtocolError("payload_len", f"declares {payload_len} bytes but {len(data) - ENVELOPE_SIZE} "
-                                           "follow the envelope (truncated or trailing data)")
-    payload = data[ENVELOPE_SIZE:]
+    # bit 1 only sizes the trailer here; whether this kind may be signed is checked with the flags
+    trailer = SIGNATURE_SIZE if flags & FLAG_SIGNED else 0
+    if payload_len != len(data) - ENVELOPE_SIZE - trailer:
+        raise ProtocolError("payload_len", _length_problem(payload_len, len(data), flags))
+    payload = data[ENVELOPE_SIZE:ENVELOPE_SIZE + payload_len]
     actual = zlib.crc32(payload, zlib.crc32(data[:CRC_OFFSET]))
     if actual != crc:
         raise ProtocolError("checksum", f"crc32 in envelope 0x{crc:08x}, computed 0x{actual:08x}")
@@ -163,14 +176,31 @@ def _open_envelope(data: memoryview, expect):
     if expect is not None and cls is not expect:
         raise ProtocolError("kind", f"got {cls.__name__} ({kind}), expected {expect.__name__} "
                                     f"({KINDS[expect]})")
-    if flags != FLAG_ZSTD:
-        raise ProtocolError("flags", f"0x{flags:02x}, version {VERSION} requires 0x{FLAG_ZSTD:02x}")
+    if flags != FLAG_ZSTD and not (flags == SIGNED_FLAGS and cls is SIGNED_TYPE):
+        raise ProtocolError("flags", _flags_problem(flags, cls))
     if body_len > MAX_BODY_BYTES:
         raise ProtocolError("body_len", f"{body_len} exceeds MAX_BODY_BYTES {MAX_BODY_BYTES}")
     if not 1 <= header_len <= min(body_len, MAX_HEADER_BYTES):
         raise ProtocolError("header_len", f"{header_len} not in 1..min(body_len {body_len}, "
                                           f"MAX_HEADER_BYTES {MAX_HEADER_BYTES})")
     return cls, body_len, header_len, payload
+
+
+def _length_problem(payload_len: int, size: int, flags: int) -> str:
+    follow = size - ENVELOPE_SIZE
+    if flags & FLAG_SIGNED:
+        return (f"declares {payload_len} bytes and a {SIGNATURE_SIZE}-byte signature (flags 0x{flags:02x}) "
+                f"but {follow} follow the envelope (truncated or trailing data)")
+    return f"declares {payload_len} bytes but {follow} follow the envelope (truncated or trailing data)"
+
+
+def _flags_problem(flags: int, cls) -> str:
+    signed = SIGNED_TYPE.__name__
+    if flags == SIGNED_FLAGS:
+        return (f"0x{flags:02x} (signed) is allowed only for {signed} ({KINDS[SIGNED_TYPE]}), "
+                f"not {cls.__name__} ({KINDS[cls]})")
+    return (f"0x{flags:02x}, version {VERSION} allows 0x{FLAG_ZSTD:02x} "
+            f"(and 0x{SIGNED_FLAGS:02x}, signed, for {signed})")
 
 
 def _decompress(payload: memoryview, body_len: int) -> bytes:
@@ -197,12 +227,29 @@ def _no_ext(code, data):
     raise ValueError(f"msgpack ext type {code} is not allowed")
 
 
+class _RepeatedKey(Exception):
+    """Raised from inside msgpack, caught by _unpack_header: a map repeats a key."""
+
+
+def _unique_map(pairs) -> dict:
+    # A plain dict would silently keep the last copy, and another reader may keep the first: two
+    # programs would then see two different messages in the same bytes. So a repeat is invalid.
+    result = {}
+    for key, value in pairs:
+        if key in result:
+            raise _RepeatedKey(key)
+        result[key] = value
+    return result
+
+
 def _unpack_header(raw: bytes) -> dict:
     try:
         header = msgpack.unpackb(
             raw, raw=False, strict_map_key=True, use_list=True, ext_hook=_no_ext,
-            max_str_len=MAX_HEADER_BYTES, max_bin_len=0,
+            object_pairs_hook=_unique_map, max_str_len=MAX_HEADER_BYTES, max_bin_len=0,
             max_ext_len=0, max_array_len=messages.MAX_RETURNS, max_map_len=messages.MAX_TENSORS)
+    except _RepeatedKey as error:
+        raise ProtocolError("header", f"repeated map key {short(error.args[0])}") from None
     except Exception as error:   # a foreign parser's many error types, all meaning "bad header"
         raise ProtocolError("header", f"not a valid msgpack map: {type(error).__name__}: {error}") from None
     if not isinstance(header, dict):

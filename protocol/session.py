@@ -36,6 +36,8 @@ class SessionSpec:
     tls_certificate: str = ""                  # PEM: this node's certificate (tls/quic listen; mTLS)
     tls_private_key: str = ""                  # PEM: its private key
     tls_mtls: bool = False                     # mutual TLS: clients present certificates too
+    access_control: str = ""                   # router: zenoh `access_control` block, JSON (protocol/acl.py)
+    gossip: bool = True                        # peer discovery; off: talk to the configured routers only
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -65,6 +67,10 @@ class SessionSpec:
                                  "(the PEM file of the CA that signed the router's certificate)")
         if self.tls_mtls and not self.tls_certificate:
             raise TransportError("tls_mtls: mutual TLS needs this node's tls_certificate and tls_private_key")
+        if self.access_control and not (self.mode == "router" and self.tls_mtls):
+            # subjects are certificate common names: without mTLS nobody would match, and a
+            # client or peer does not route for others, so its ACL would protect nothing
+            raise TransportError("access_control: needs mode 'router' with tls_mtls")
 
     def uses_tls(self) -> bool:
         return any(ep.split("/", 1)[0] in SECURE for ep in (*self.listen, *self.connect))

@@ -56,8 +56,12 @@ def zenoh_config(spec: SessionSpec) -> "zenoh.Config":
         settings[tls + "enable_mtls"] = True
         settings[tls + "connect_certificate"] = spec.tls_certificate
         settings[tls + "connect_private_key"] = spec.tls_private_key
+    if not spec.gossip:
+        settings["scouting/gossip/enabled"] = False
     for key, value in settings.items():
         conf.insert_json5(key, json.dumps(value))
+    if spec.access_control:
+        conf.insert_json5("access_control", spec.access_control)
     return conf
 
 

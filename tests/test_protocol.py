@@ -180,9 +180,24 @@ def body_message(cls, body: bytes, header_len: int, level=3) -> bytes:
     return codec.pack_envelope(codec.KINDS[cls], codec.FLAG_ZSTD, len(body), header_len, payload)
 
 
-def raw_message(cls, header: dict, arrays=(), pad=True) -> bytes:
-    """A message laid out as a (possibly invalid) encoder would: header, padding, arrays."""
-    head = msgpack.packb(header, use_bin_type=True)
+class Pairs(list):
+    """A msgpack map written as (key, value) pairs, so that a key can repeat (a dict cannot)."""
+
+
+def pack_pairs(value) -> bytes:
+    """msgpack of ``value``, where every Pairs (at any depth, also inside dicts) keeps its repeats."""
+    if isinstance(value, dict):
+        value = Pairs(value.items())
+    if isinstance(value, Pairs):
+        return msgpack.Packer().pack_map_header(len(value)) + b"".join(
+            pack_pairs(k) + pack_pairs(v) for k, v in value)
+    return msgpack.packb(value, use_bin_type=True)
+
+
+def raw_message(cls, header, arrays=(), pad=True) -> bytes:
+    """A message laid out as a (possibly invalid) encoder would: header, padding, arrays.
+    ``header``: a dict, whose values may be Pairs (repeated keys), or a Pairs itself."""
+    head = pack_pairs(header)
     body = head + bytes(-len(head) % 8 if pad else 0)
     for array in arrays:
         raw = np.ascontiguousarray(array).tobytes()
@@ -252,10 +267,28 @@ def test_rejects_checksum_mismatch():
         decode(bytes(data))
 
 
-@pytest.mark.parametrize("flags", [0x00, 0x03, 0x80])
-def test_rejects_unknown_flags(flags):
-    with rejects("flags", f"0x{flags:02x}"):
-        decode(envelope(encode(SAMPLES["ack"]), flags=flags))
+@pytest.mark.parametrize("flags", [0x00, 0x02, 0x80, 0x81, 0x83, 0x07])
+@pytest.mark.parametrize("sample", ["ack", "weights16"])
+def test_rejects_unknown_flags(sample, flags):
+    # with bit 1 set the message must have a 64-byte signature to get past the length check
+    signature = bytes(codec.SIGNATURE_SIZE) if flags & codec.FLAG_SIGNED else b""
+    with rejects("flags", f"0x{flags:02x}", "allows 0x01"):
+        decode(envelope(encode(SAMPLES[sample]), flags=flags) + signature)
+
+
+@pytest.mark.parametrize("sample", ["chunk", "ack", "edge-stats", "eval-request"])
+def test_rejects_signed_flags_on_kinds_other_than_policy_weights(sample):
+    data = envelope(encode(SAMPLES[sample]), flags=0x03) + bytes(codec.SIGNATURE_SIZE)
+    with rejects("flags", "0x03 (signed) is allowed only for PolicyWeights (2)", type(SAMPLES[sample]).__name__):
+        decode(data)
+
+
+def test_signed_length_counts_the_signature_outside_payload_len():
+    data = envelope(encode(SAMPLES["weights16"]), flags=0x03)
+    assert decode(data + bytes(64)) == SAMPLES["weights16"]        # decode never checks the signature
+    for bad in (data, data + bytes(63), data + bytes(65)):
+        with rejects("payload_len", "64-byte signature", "truncated or trailing"):
+            decode(bad)
 
 
 def test_rejects_oversized_declared_sizes():
@@ -351,6 +384,44 @@ def test_rejects_non_str_map_keys_and_invalid_utf8():
     assert b"\xff" in head
     with rejects("header", "UnicodeDecodeError"):
         decode(body_message(Ack, head + bytes(-len(head) % 8), len(head)))
+
+
+def repeating(header: dict, path: tuple, key, value=None) -> dict:
+    """``header`` with the map at ``path`` (keys from the top) written as Pairs with ``key`` repeated
+    at its end (with ``value``, or the same value again)."""
+    if not path:
+        return Pairs([*header.items(), (key, header[key] if value is None else value)])
+    return {**header, path[0]: repeating(header[path[0]], path[1:], key, value)}
+
+
+@pytest.mark.parametrize("sample, path, key, value", [
+    ("ack", (), "run_id", None),                                    # the same value twice
+    ("ack", (), "run_id", "run-2"),                                 # which copy would win?
+    ("ack", (), "reason", ""),
+    ("chunk", (), "frames", None),                                  # an array field
+    ("chunk", ("actions",), "offset", None),                        # inside a descriptor
+    ("chunk", ("frames",), "shape", [1, 8, 8, 3]),
+    ("weights16", ("tensors",), "actor.bias", None),                # the tensors table
+    ("weights16", ("tensors", "actor.bias"), "length", None),       # a tensor's descriptor
+    ("weights8", ("tensors",), "encoder.conv0.weight:scale", None),
+    ("edge-stats", ("counters",), "steps", 5.0),                    # counters
+    ("cloud-stats", ("losses",), "loss/model", 0.0),                # losses
+    ("cloud-stats", ("counters",), "updates", None),
+])
+def test_rejects_repeated_map_keys_in_any_map(sample, path, key, value):
+    msg = SAMPLES[sample]
+    header, arrays = fields_of(msg)
+    assert decode(raw_message(type(msg), header, arrays)) == msg   # the builder itself is sound
+    with rejects("header", f"repeated map key {key!r}"):
+        decode(raw_message(type(msg), repeating(header, path, key, value), arrays))
+
+
+def test_rejects_repeated_map_key_at_the_start_and_in_a_nested_garbage_map():
+    header, arrays = fields_of(SAMPLES["ack"])
+    with rejects("header", "repeated map key 'run_id'"):           # first and second pair
+        decode(raw_message(Ack, Pairs([("run_id", "a"), ("run_id", "run-1"), *list(header.items())[1:]])))
+    with rejects("header", "repeated map key 'x'"):                 # a map no field expects: still refused
+        decode(raw_message(Ack, {**header, "reason": Pairs([("x", 1), ("x", 1)])}))
 
 
 def test_rejects_missing_field():

@@ -1,7 +1,9 @@
 """Property tests: random valid messages round trip exactly; random and mutated bytes only ever
-raise ProtocolError (or, where a mutation keeps the message valid, decode to a valid message)."""
+raise ProtocolError (or, where a mutation keeps the message valid, decode to a valid message); a
+map with a repeated key is always refused; a mutated signed message never verifies."""
 import os
 import struct
+import zlib
 
 import msgpack
 import numpy as np
@@ -12,7 +14,7 @@ from hypothesis.extra import numpy as hnp
 
 from selfdreamer.protocol import (Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult,
                                   PolicyWeights, ProtocolError, decode, encode)
-from selfdreamer.protocol import codec
+from selfdreamer.protocol import codec, signing
 from selfdreamer.protocol.messages import kept_steps
 
 # CI budget; SELFDREAMER_FUZZ=50 multiplies it for a deep run on a quiet machine
@@ -26,6 +28,8 @@ ints = st.integers(0, 2**63 - 1)
 versions = st.integers(-1, 2**63 - 1)
 f32 = dict(width=32, allow_nan=False, allow_infinity=False)
 any_float = st.floats(allow_nan=True, allow_infinity=True)
+KEY = signing.generate_signing_key()
+SIGNER, VERIFIER = signing.Signer(KEY), signing.Verifier(KEY.public_key())
 
 
 @st.composite
@@ -84,6 +88,9 @@ messages = st.one_of(
     st.builds(EvalResult, ids, ids, ints, versions, ints,
               hnp.arrays(np.float32, st.integers(1, 5), elements=st.floats(**f32))),
 )
+
+
+signed_weights = weights().map(lambda w: SIGNER.sign(encode(w)))
 
 
 def decodes_or_refuses(data: bytes):
@@ -213,3 +220,105 @@ def test_header_fields_replaced_by_garbage_only_raise_protocol_error(msg, data):
     payload = zstandard.ZstdCompressor(level=1).compress(body)
     decodes_or_refuses(codec.pack_envelope(codec.KINDS[type(msg)], codec.FLAG_ZSTD, len(body), len(head),
                                            payload))
+
+
+# ---------------------------------------------------------------- repeated map keys
+plain = st.recursive(   # msgpack values the header unpacker accepts as such (no bin, no ext)
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | any_float | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
+    max_leaves=8)
+
+
+def _maps(value, path=()):
+    """Paths of every non-empty map inside ``value`` (the header itself is the path ())."""
+    if isinstance(value, dict):
+        if value:
+            yield path
+        for key, inner in value.items():
+            yield from _maps(inner, path + (key,))
+
+
+def _pack_repeating(value, path, key, copy, at) -> bytes:
+    """msgpack of ``value`` with ``key`` of the map at ``path`` written a second time (value
+    ``copy``) at position ``at`` among that map's pairs."""
+    if not isinstance(value, dict):
+        return msgpack.packb(value, use_bin_type=True)
+    pairs = [(k, _pack_repeating(v, path[1:], key, copy, at) if path and k == path[0]
+              else msgpack.packb(v, use_bin_type=True)) for k, v in value.items()]
+    if not path:
+        pairs.insert(at % (len(pairs) + 1), (key, msgpack.packb(copy, use_bin_type=True)))
+    return msgpack.Packer().pack_map_header(len(pairs)) + b"".join(
+        msgpack.packb(k, use_bin_type=True) + v for k, v in pairs)
+
+
+@MANY
+@given(messages, st.data())
+def test_repeated_map_key_anywhere_is_refused(msg, data):
+    # Whatever map repeats a key (header, descriptor, tensors, counters, losses), wherever the copy
+    # sits and whatever it holds (the same value or another), decode refuses: no copy ever wins.
+    header, arrays = codec._header(type(msg), msg.__dict__)
+    path = data.draw(st.sampled_from(list(_maps(header))))
+    target = header
+    for key in path:
+        target = target[key]
+    key = data.draw(st.sampled_from(sorted(target)))
+    copy = data.draw(st.just(target[key]) | plain)
+    head = _pack_repeating(header, path, key, copy, data.draw(st.integers(0, 10**6)))
+    body = head + bytes(-len(head) % 8) + b"".join(a.tobytes() + bytes(-a.nbytes % 8) for a in arrays)
+    payload = zstandard.ZstdCompressor(level=1).compress(body)
+    try:
+        decode(codec.pack_envelope(codec.KINDS[type(msg)], codec.FLAG_ZSTD, len(body), len(head), payload))
+    except ProtocolError as error:
+        assert error.field == "header" and str(error) == f"header: repeated map key {key!r}", error
+        return
+    raise AssertionError(f"a repeated key {key!r} in {path} decoded")
+
+
+# ---------------------------------------------------------------- signed PolicyWeights
+@FEW
+@given(weights())
+def test_signed_weights_verify_and_decode_as_the_unsigned_message(msg):
+    signed = SIGNER.sign(encode(msg))
+    VERIFIER.verify(signed)
+    assert signing.is_signed(signed) and len(signed) == len(encode(msg)) + codec.SIGNATURE_SIZE
+    assert decode(signed, expect=PolicyWeights) == msg
+
+
+def _refix_crc(data: bytes) -> bytes:
+    """``data`` with the crc recomputed as if the last 64 bytes were the signature: a forger's edit
+    that the checksum cannot see."""
+    if len(data) < codec.ENVELOPE_SIZE + codec.SIGNATURE_SIZE:
+        return data
+    body = data[:-codec.SIGNATURE_SIZE]
+    crc = zlib.crc32(body[codec.ENVELOPE_SIZE:], zlib.crc32(body[:codec.CRC_OFFSET]))
+    return body[:codec.CRC_OFFSET] + struct.pack("<I", crc) + body[codec.ENVELOPE_SIZE:] + data[-codec.SIGNATURE_SIZE:]
+
+
+@MANY
+@given(signed_weights, st.lists(mutations, min_size=1, max_size=3), st.booleans())
+def test_mutated_signed_weights_never_verify_and_only_raise_protocol_error(original, edits, fix_crc):
+    data = original
+    for edit in edits:
+        data = mutate(data, edit)
+    if fix_crc:
+        data = _refix_crc(data)
+    if data == original:
+        return
+    try:
+        VERIFIER.verify(data)
+    except ProtocolError as error:
+        assert error.field == "signature", error
+    else:
+        raise AssertionError(f"mutated signed bytes verified: {edits}")
+    decodes_or_refuses(data)   # decode ignores the signature: an edit inside it may still decode
+
+
+@MANY
+@given(st.binary(max_size=400))
+def test_verify_of_random_bytes_raises_protocol_error(data):
+    try:
+        VERIFIER.verify(data)
+    except ProtocolError as error:
+        assert error.field == "signature"
+        return
+    raise AssertionError("random bytes verified")

@@ -172,6 +172,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"env.render: expected 'faithful' or 'fast', got {cfg.env.render!r}")
     if cfg.train.precision not in ("32", "bf16"):
         raise ConfigError(f"train.precision: expected '32' or 'bf16', got {cfg.train.precision!r}")
+    tls = [n for n in ("tls_root_ca", "tls_certificate", "tls_private_key") if getattr(cfg.transport, n)]
+    if cfg.transport.secure and (tls or cfg.transport.tls_mtls):
+        raise ConfigError(f"transport.secure: the identity folder replaces transport.tls_*; remove "
+                          f"transport.{(tls or ['tls_mtls'])[0]}")
     if cfg.cloud.weights_dtype not in WEIGHT_DTYPES:
         raise ConfigError(f"cloud.weights_dtype: expected one of {WEIGHT_DTYPES}, got {cfg.cloud.weights_dtype!r}")
 

@@ -17,6 +17,9 @@ class TransportConfig:
     tls_certificate: str = ""                  # this node's certificate (listening side; both with mTLS)
     tls_private_key: str = ""
     tls_mtls: bool = False                     # routers accept only clients with a CA-signed certificate
+    # a folder made by `selfdreamer-secure` (DIR/cloud, DIR/edges/<id>, DIR/dashboard): mTLS with its
+    # certificate, the router's access control from its identities, signed weights; replaces tls_*
+    secure: str = ""
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,10 @@ class CloudConfig:
     stats_every_s: float = 2.0
     max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
     ingest_queue: int = 256                    # queries waiting for a worker; beyond that: `busy`
+    edge_max_in_flight: int = 8                # per edge: queries accepted, unanswered (0 = no limit); beyond: `busy`
+    edge_bytes_per_s: float = 0.0              # per edge: token bucket over chunk bytes (0 = no limit); beyond: `busy`
+    edge_burst_bytes: int = 64 << 20           # per edge: the bucket's size (2 x max_chunk_bytes)
+    edge_table_size: int = 4096                # edges those limits track; when full, the least recent idle one goes
     prefetch: int = 2                          # training batches prepared ahead of the learner (per batch worker)
     batch_workers: int = 1                     # with workers > 0: processes that hold the replay and build batches
     eval_timeout_s: float = 600.0              # give up collecting one evaluation's returns after this
@@ -57,12 +64,34 @@ class CloudConfig:
     deadline_s: float = 0.0                    # stop after this long (0 = run until train.steps or a signal)
 
 
-def session_kwargs(t: TransportConfig) -> dict:
-    """The TransportConfig fields a protocol.transport.SessionSpec takes (mode/endpoints apart)."""
-    return {"shared_memory": t.shared_memory, "max_message_bytes": t.max_message_bytes,
-            "lease_ms": t.lease_ms, "tx_queue_data": t.tx_queue_data, "open_timeout_s": t.open_timeout_s,
-            "tls_root_ca": t.tls_root_ca, "tls_certificate": t.tls_certificate,
-            "tls_private_key": t.tls_private_key, "tls_mtls": t.tls_mtls}
+def session_kwargs(t: TransportConfig, identity=None) -> dict:
+    """The TransportConfig fields a protocol.transport.SessionSpec takes (mode/endpoints apart);
+    with `identity` (common.identity.Identity of transport.secure), its mTLS settings."""
+    out = {"shared_memory": t.shared_memory, "max_message_bytes": t.max_message_bytes,
+           "lease_ms": t.lease_ms, "tx_queue_data": t.tx_queue_data, "open_timeout_s": t.open_timeout_s,
+           "tls_root_ca": t.tls_root_ca, "tls_certificate": t.tls_certificate,
+           "tls_private_key": t.tls_private_key, "tls_mtls": t.tls_mtls}
+    if identity is not None:
+        out.update(identity_kwargs(identity))
+    return out
+
+
+def identity_kwargs(identity) -> dict:
+    """SessionSpec settings of a `selfdreamer-secure` identity: mTLS with its certificate, and no
+    peer gossip (a process talks to its routers only, so every message passes their access control)."""
+    return {"tls_root_ca": identity.ca, "tls_certificate": identity.cert, "tls_private_key": identity.key,
+            "tls_mtls": True, "gossip": False}
+
+
+SECURE_PROTOCOLS = ("tls", "quic")
+
+
+def check_secure_endpoints(setting: str, endpoints) -> None:
+    """With --secure every endpoint must be tls/ or quic/: a tcp/ one would carry no identity."""
+    for ep in endpoints:
+        if ep.split("/", 1)[0] not in SECURE_PROTOCOLS:
+            raise ValueError(f"{setting}: --secure needs tls/ or quic/ endpoints, got {ep!r} "
+                             f"(e.g. tls/{ep.split('/', 1)[-1]})")
 
 
 def train_ratio(cfg) -> float:

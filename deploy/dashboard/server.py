@@ -78,7 +78,9 @@ def serve(state: RunState, host: str, port: int) -> ThreadingHTTPServer:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="selfdreamer-dashboard", description=__doc__.split("\n")[0])
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the cloud's Zenoh endpoint")
-    p.add_argument("--run", default="default", help="run id (keys selfdreamer/<run>/...)")
+    p.add_argument("--run-id", "--run", dest="run", default="default", help="run id (keys selfdreamer/<run>/...)")
+    p.add_argument("--secure", metavar="DIR", default="", help="read-only identity folder from "
+                   "`selfdreamer-secure init` (DIR/dashboard); needs a tls/ or quic/ --connect")
     p.add_argument("--http", default="127.0.0.1:8080", metavar="HOST:PORT",
                    help="where to serve (port 0: any free port); 0.0.0.0 serves every interface")
     p.add_argument("--max-points", type=int, default=600, help="points kept per time series")
@@ -98,6 +100,11 @@ def main(argv=None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
+        feed = StatsFeed(args.connect, args.run, state, secure=args.secure)
+    except (ValueError, OSError) as exc:
+        print(f"dashboard: {exc}", file=sys.stderr, flush=True)
+        return 2
+    try:
         httpd = serve(state, args.host, args.port)
     except OSError as exc:
         print(f"dashboard: cannot serve on {args.http}: {exc}", file=sys.stderr, flush=True)
@@ -105,7 +112,7 @@ def main(argv=None) -> int:
     shown = "127.0.0.1" if args.host in ("0.0.0.0", "") else args.host
     print(f"dashboard: serving http://{shown}:{httpd.server_port}/ (run {args.run!r}, "
           f"statistics from {args.connect})", flush=True)
-    feed = StatsFeed(args.connect, args.run, state).start()
+    feed.start()
     try:
         while not stop.wait(0.5):
             if feed.error:

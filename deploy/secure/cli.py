@@ -1,0 +1,123 @@
+"""selfdreamer-secure: make and inspect the certificates and keys of a SelfDreamer deployment.
+
+    selfdreamer-secure init DIR --edges edge-1,edge-2 [--host NAME ...] [--days N]
+    selfdreamer-secure add-edge DIR EDGE_ID [--days N]
+    selfdreamer-secure show DIR
+
+init makes a CA (DIR/ca.pem, DIR/ca.key) and one folder per machine: DIR/cloud (the router and
+learner: TLS certificate, the weights-signing key, the list of edges), DIR/edges/<id> (one per
+robot) and DIR/dashboard (read-only). Copy each folder to its machine; DIR/ca.key stays here.
+Nothing is ever overwritten. Errors: exit status 2 and one line on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from . import pki
+
+PROG = "selfdreamer-secure"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):                      # usage errors: exit 2, short
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: {message}\n")
+
+
+def _days(text: str) -> int:
+    try:
+        return pki.check_days(int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of days, got {text!r}") from None
+    except pki.PkiError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--days: ")) from None
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog=PROG, description=__doc__.splitlines()[0],
+                 epilog="Run '%(prog)s COMMAND --help' for a command's options.")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
+    p = sub.add_parser("init", help="make the CA and the cloud, edge and dashboard folders",
+                       description="Make DIR/ca.pem, DIR/ca.key and the folders DIR/cloud, DIR/edges/<id>, "
+                                   "DIR/dashboard. Refuses a DIR that already holds ca.pem.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--edges", required=True, metavar="ID,ID,...",
+                   help="comma-separated edge ids (A-Z a-z 0-9 . _ -, first a letter or digit)")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a name or IP address the edges use to reach the cloud's router (repeat it; "
+                        "default: localhost and 127.0.0.1)")
+    p.add_argument("--days", type=_days, default=pki.DEFAULT_DAYS, metavar="N",
+                   help=f"validity of every certificate (default {pki.DEFAULT_DAYS})")
+    p = sub.add_parser("add-edge", help="issue one more edge with the existing CA",
+                       description="Make DIR/edges/EDGE_ID/ and DIR/cloud/edges/EDGE_ID.pem with DIR/ca.key.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("edge_id", metavar="EDGE_ID")
+    p.add_argument("--days", type=_days, default=pki.DEFAULT_DAYS, metavar="N",
+                   help=f"validity of the certificate (default {pki.DEFAULT_DAYS}, never past the CA's)")
+    p = sub.add_parser("show", help="list the certificates, their expiry and fingerprints",
+                       description="List every certificate of DIR with its expiry, days left and fingerprint.")
+    p.add_argument("dir", metavar="DIR")
+    return ap
+
+
+def _init(args) -> int:
+    edges = [e.strip() for e in args.edges.split(",") if e.strip()]
+    hosts = [h for value in args.host for h in value.split(",") if h.strip()]
+    created = pki.init_bundle(args.dir, edges, hosts=hosts, days=args.days)
+    d = args.dir
+    print(f"created {len(created)} files in {d} (certificates valid for {args.days} days)")
+    print(f"  {os.path.join(d, 'cloud')}      -> the cloud machine (router, learner)")
+    for edge in edges:
+        print(f"  {os.path.join(d, 'edges', edge)} -> the robot {edge}")
+    print(f"  {os.path.join(d, 'dashboard')}  -> the dashboard (read-only)")
+    print(f"  {os.path.join(d, pki.CA_KEY)}     stays here (add-edge needs it); keep it secret")
+    return 0
+
+
+def _add_edge(args) -> int:
+    pki.add_edge(args.dir, args.edge_id, days=args.days)
+    bundle = os.path.join(args.dir, "edges", args.edge_id)
+    public = os.path.join(args.dir, pki.CLOUD, "edges", f"{args.edge_id}.pem")
+    print(f"created {bundle} and {public}")
+    print(f"copy {bundle} to the robot {args.edge_id}, copy {public} to the cloud's edges folder, and "
+          "restart the cloud (the router's access control is read at start)")
+    return 0
+
+
+def _show(args) -> int:
+    report = pki.inspect(args.dir)
+    head = ("ROLE", "NAME", "NOT AFTER", "DAYS", "SHA256", "FILE", "NOTE")
+    lines = [(r.role, r.name, r.not_after.date().isoformat(), str(r.days_left), r.fingerprint, r.path,
+              "; ".join(r.notes)) for r in report.rows]
+    widths = [max(len(x[i]) for x in (head, *lines)) for i in range(len(head))]
+    for cols in (head, *lines):
+        cells = [c.rjust(w) if i == 3 else c.ljust(w) for i, (c, w) in enumerate(zip(cols, widths))]
+        print("  ".join(cells).rstrip())
+    if report.weights_key_id:
+        print(f"weights key id: {report.weights_key_id}  ({report.weights_path})")
+    else:
+        print(f"weights key id: none ({os.path.join(args.dir, pki.CLOUD, pki.VERIFY)} missing)")
+    if report.problems():
+        print(f"{report.problems()} certificate(s) need attention (see NOTE)")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return {"init": _init, "add-edge": _add_edge, "show": _show}[args.command](args)
+    except pki.PkiError as exc:
+        msg = str(exc)
+    except OSError as exc:                          # anything the checks above did not name
+        where = f"{exc.filename}: " if exc.filename else ""
+        msg = f"{where}{exc.strerror or exc}"
+    except KeyboardInterrupt:
+        return 130
+    print(f"{PROG}: {msg}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
