@@ -37,12 +37,14 @@ IN_FLIGHT, RATE, TABLE = "in_flight", "rate", "table"
 
 def check_limits(max_in_flight: int, bytes_per_s: float, burst_bytes: int, max_edges: int = 1) -> None:
     """ValueError naming the config key of the first bad value."""
-    for name, value in (("edge_max_in_flight", max_in_flight), ("edge_bytes_per_s", bytes_per_s),
-                        ("edge_burst_bytes", burst_bytes)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"cloud.{name}: must be >= 0, got {value}")
-    if not (isinstance(max_edges, int) and max_edges >= 1):
-        raise ValueError(f"cloud.edge_table_size: must be >= 1, got {max_edges}")
+    for name, value, least in (("edge_max_in_flight", max_in_flight, 0), ("edge_bytes_per_s", bytes_per_s, 0),
+                               ("edge_burst_bytes", burst_bytes, 0), ("edge_table_size", max_edges, 1)):
+        try:
+            ok = math.isfinite(float(value)) and float(value) >= least
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ValueError(f"cloud.{name}: must be >= {least}, got {value}")
 
 
 @dataclass

@@ -40,7 +40,7 @@ from typing import Callable
 
 import psutil
 
-from .compose import Project, Service, resolve_executable
+from .compose import Project, Service, map_volumes, resolve_executable
 from .console import Console
 
 # Sets PR_SET_PDEATHSIG (prctl option 1) and execs the real command, keeping its pid. SIGKILL, not
@@ -299,7 +299,7 @@ class Supervisor:
                              name=f"health-{r.name}").start()
 
     def _check(self, r: Replica, proc, hc) -> None:
-        argv = resolve_executable(list(hc.test))
+        argv = resolve_executable([map_volumes(a, r.service.volumes) for a in hc.test])   # as in the container
         env = self.project.local_process(r.service.name, r.index)[1]
         try:
             done = subprocess.run(argv, env=env, stdin=subprocess.DEVNULL, capture_output=True,

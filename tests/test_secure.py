@@ -50,15 +50,21 @@ def summary(folder, edge):
 
 
 @pytest.mark.slow
-def test_secure_run_is_unaffected_by_a_rogue_holding_an_edge_identity(tmp_path, secrets):
+@pytest.mark.parametrize("topology", ["embedded", "router-apart"])
+def test_secure_run_is_unaffected_by_a_rogue_holding_an_edge_identity(tmp_path, secrets, topology):
     ids, other = secrets
     port = free_port()
     server = f"tls/localhost:{port}"
     logdir = str(tmp_path / "cloud")
     procs, rogue = Procs(str(tmp_path)), None
     try:
-        procs.start("cloud", cloud_args("sec", logdir, listen=f"tls/127.0.0.1:{port}")
-                    + ["--secure", str(ids / "cloud")])
+        if topology == "embedded":      # the cloud is the router
+            where = {"listen": f"tls/127.0.0.1:{port}"}
+        else:                           # a stand-alone router; the cloud joins it as the identity `cloud`
+            procs.start("router", ["selfdreamer.deploy.router", "--listen", f"tls/127.0.0.1:{port}",
+                                   "--secure", str(ids / "cloud"), "--deadline", "200"])
+            where = {"connect": server}
+        procs.start("cloud", cloud_args("sec", logdir, **where) + ["--secure", str(ids / "cloud")])
         wait_until(lambda: "cloud serving" in procs.log("cloud") or procs.procs["cloud"][0].poll() is not None,
                    90, procs, "the cloud to serve")
         assert procs.procs["cloud"][0].poll() is None, procs.tail()
@@ -70,7 +76,8 @@ def test_secure_run_is_unaffected_by_a_rogue_holding_an_edge_identity(tmp_path, 
         for edge in ("edge-1", "edge-2"):
             assert procs.wait(edge, 150) == 0, procs.tail()
         assert rogue.wait(90) == 0, (tmp_path / "rogue.log").read_text()[-3000:]
-        assert procs.procs["cloud"][0].poll() is None, procs.tail()      # the legitimate run continues
+        for name in procs.procs:                                          # the legitimate run continues
+            assert name.startswith("edge") or procs.procs[name][0].poll() is None, procs.tail()
     finally:
         if rogue is not None and rogue.poll() is None:
             rogue.kill()

@@ -172,6 +172,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"env.render: expected 'faithful' or 'fast', got {cfg.env.render!r}")
     if cfg.train.precision not in ("32", "bf16"):
         raise ConfigError(f"train.precision: expected '32' or 'bf16', got {cfg.train.precision!r}")
+    c = cfg.cloud
+    for name, least in (("edge_max_in_flight", 0), ("edge_bytes_per_s", 0), ("edge_burst_bytes", 0),
+                        ("edge_table_size", 1)):
+        if not getattr(c, name) >= least:             # NaN fails too
+            raise ConfigError(f"cloud.{name}: must be >= {least}, got {getattr(c, name)}")
     tls = [n for n in ("tls_root_ca", "tls_certificate", "tls_private_key") if getattr(cfg.transport, n)]
     if cfg.transport.secure and (tls or cfg.transport.tls_mtls):
         raise ConfigError(f"transport.secure: the identity folder replaces transport.tls_*; remove "
