@@ -1,6 +1,7 @@
 """A stand-alone Zenoh router (zenohd is not on PyPI; a Python session in router mode does the job).
 
-    python -m selfdreamer.deploy.router --listen tcp/0.0.0.0:7447 [--connect tcp/other:7447 ...]
+    selfdreamer-router --listen tcp/0.0.0.0:7447 [--connect tcp/other:7447 ...] [--secure DIR/cloud]
+    (or python -m selfdreamer.deploy.router ...)
 
 Use it when the router runs apart from the cloud: `selfdreamer-cloud --connect tcp/HOST:7447` and
 `selfdreamer-edge --server tcp/HOST:7447`. Several routers joined with --connect form a mesh.
@@ -23,7 +24,7 @@ from selfdreamer.protocol.transport import SessionSpec, Transport, TransportErro
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="selfdreamer-router", description=__doc__.splitlines()[0])
     ap.add_argument("--listen", nargs="+", required=True, help="endpoints, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--connect", nargs="*", default=[], help="other routers of the mesh")
     ap.add_argument("--shared-memory", action="store_true", help="allow zenoh shared memory (same host)")

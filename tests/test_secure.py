@@ -255,3 +255,34 @@ def test_edge_refuses_forged_truncated_replayed_and_unsigned_weights(tmp_path, s
     assert rx2.offer(good[2]) and rx2.current()[1] == 2
     assert rx2.offer(good[3]) and rx2.current()[1] == 3
     assert json.load(open(state)) == {"run_id": "r", "version": 3}
+
+
+# ----------------------------------------------------------------------------- the launcher's secure stack
+@pytest.mark.slow
+def test_launcher_runs_the_secure_compose_stack(tmp_path):
+    """`selfdreamer-launch --secure DIR` creates the identities, runs deploy/compose.secure.yaml
+    (tls/ endpoints, access control, signed weights) and follows it as the read-only identity."""
+    from launch_util import Proc, get_json
+    import signal
+    zport, hport = free_port(), free_port()
+    ids, logdir = tmp_path / "ids", tmp_path / "run"
+    env = dict(os.environ, SD_ZENOH_PORT=str(zport), SD_DASHBOARD_PORT=str(hport), SD_PRESET="debug",
+               SD_MAX_CLOUD_LAG="0")
+    la = Proc([PY, "-m", "selfdreamer.deploy.launch", "--secure", str(ids), "--logdir", str(logdir),
+               "--progress-every", "2", "--no-report"], env=env)
+    try:
+        la.wait_line("stack ready in", 120)
+        assert (ids / "edges" / "edge-2" / "key.pem").stat().st_mode & 0o777 == 0o600
+        state = get_json(f"http://127.0.0.1:{hport}/api/state")
+        assert set(state["edges"]) == {"edge-1", "edge-2"}
+        la.wait_for(lambda: any(l.startswith("progress") and "policy v" in l and "policy v0" not in l
+                                for l in la.lines), 90, "a policy version in the progress line")
+        la.signal(signal.SIGINT)
+        assert la.wait(60) == 0, la.text()
+    finally:
+        la.close()
+    text = la.text()
+    assert "--listen tls/127.0.0.1:" in text and f"--secure {ids}/cloud" in text and f"{ids}/edges/edge-2" in text
+    assert "access control: default deny; edges edge-1, edge-2; readers dashboard" in text
+    chunks = list(ChunkStore(os.path.join(logdir, "cloud", "store")).iter_chunks())
+    assert {c.edge_id for c in chunks} == {"edge-1", "edge-2"}
