@@ -139,9 +139,10 @@ def test_cloud_config_defaults_and_validation():
     assert (c.edge_max_in_flight, c.edge_bytes_per_s, c.edge_burst_bytes, c.edge_table_size) == \
         (8, 0.0, 64 << 20, 4096)
     assert c.edge_burst_bytes >= 2 * c.max_chunk_bytes
-    bad = load_config("debug", overrides=["cloud.edge_bytes_per_s=-1"]).cloud
     with pytest.raises(ValueError, match=r"^cloud.edge_bytes_per_s: must be >= 0, got -1.0$"):
-        IngestService(FakeNetwork().transport("c"), RUN, StuckPool(), edge_bytes_per_s=bad.edge_bytes_per_s)
+        load_config("debug", overrides=["cloud.edge_bytes_per_s=-1"])         # refused at load (exit 2)
+    with pytest.raises(ValueError, match=r"^cloud.edge_bytes_per_s: must be >= 0, got -1.0$"):
+        IngestService(FakeNetwork().transport("c"), RUN, StuckPool(), edge_bytes_per_s=-1.0)
 
 
 # ---------------------------------------------------------------------------------------------
