@@ -1,9 +1,10 @@
 """`selfdreamer-cloud`: the learner, with an embedded Zenoh router by default.
 
     selfdreamer-cloud --workers 4 [--listen tcp/127.0.0.1:7447] [--connect ENDPOINT ...]
-                      [--algo selfdreamer|dreamerpro|dreamer|tpc] [--preset P] [--config FILE]
-                      [--set key=value ...] [--logdir DIR] [--device cpu|cuda] [--run-id ID]
-                      [--deadline S] [--secure DIR/cloud]
+                      [--algo selfdreamer|dreamerpro|dreamer|tpc] [--preset paper|small|debug]
+                      [--config FILE] [--set key=value ...] [--task TASK] [--logdir DIR] [--new-run]
+                      [--device cpu|cuda] [--run-id ID] [--deadline S] [--secure DIR/cloud]
+    selfdreamer-cloud config [--preset P] [--set key=value ...]     the resolved config, as YAML
 
 Topology: without --connect this process IS the router (mode "router", listening on --listen,
 loopback by default): nothing else to install. With --connect it joins existing routers as a
@@ -11,7 +12,10 @@ client (a router mesh across machines), retrying while none answers. Edges are p
 listener that connect to the router (`selfdreamer-edge --server`).
 
 Restarting with the same --logdir resumes the run: the replay is rebuilt from <logdir>/store and the
-learner from <logdir>/checkpoint.pt. SIGTERM/SIGINT stop it cleanly (final checkpoint, session
+learner from <logdir>/checkpoint.pt, with the run's saved config.yaml; options that would change
+what it learns (architecture, task, algorithm, batch, ...) are refused with the list of keys,
+allowed ones (steps, device, workers, logging, ...) are recorded in config-history.yaml
+(common/config/resume.py). --new-run starts over. SIGTERM/SIGINT stop it cleanly (final checkpoint, session
 closed). Exit status 0 on a clean stop, 2 for a usage or config error, 1 otherwise.
 
 --secure DIR/cloud (a folder made by `selfdreamer-secure init`): mTLS with the cloud's certificate,
@@ -27,7 +31,8 @@ import signal
 import sys
 import threading
 
-from selfdreamer.common.config import ConfigError, load_config
+from selfdreamer.common.config import ConfigError, check_device
+from selfdreamer.common.config import cli
 from selfdreamer.common.config.net import check_secure_endpoints, session_kwargs
 from selfdreamer.protocol.session import TransportError
 
@@ -35,35 +40,61 @@ log = logging.getLogger("selfdreamer.cloud")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="selfdreamer-cloud", description=__doc__.splitlines()[0])
-    ap.add_argument("--workers", type=int, help="ingest worker processes (cloud.workers), plus "
+    ap = cli.parser("selfdreamer-cloud", __doc__.split("\n\n")[0])
+    ap.add_argument("--workers", type=int, help="ingest worker processes (cloud.workers, default 4), plus "
                     "cloud.batch_workers processes that hold the replay and build batches; 0 = all "
                     "of it in threads of the learner's process")
-    ap.add_argument("--listen", help="embedded router endpoint (cloud.listen), e.g. tcp/127.0.0.1:7447")
-    ap.add_argument("--connect", nargs="+", help="join these routers as a client instead of embedding one")
-    ap.add_argument("--algo", help="agent.algo")
-    ap.add_argument("--preset", default="paper", help="config preset (edges must use the same)")
-    ap.add_argument("--config", help="YAML config file")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-    ap.add_argument("--logdir", help="run folder (cloud.logdir): store, checkpoint, metrics.jsonl")
-    ap.add_argument("--device", help="cpu or cuda (train.device)")
-    ap.add_argument("--run-id", help="run id (transport.run_id)")
+    ap.add_argument("--listen", metavar="ENDPOINT",
+                    help="embedded router endpoint (cloud.listen; default: tcp/127.0.0.1:7447)")
+    ap.add_argument("--connect", nargs="+", metavar="ENDPOINT",
+                    help="join these routers as a client instead of embedding one (cloud.connect)")
+    ap.add_argument("--task", help="the task the edges run (env.task; default: cheetah_run); other chunks are refused")
+    ap.add_argument("--logdir", help="run folder (cloud.logdir; default: runs/default): store, checkpoint, "
+                    "metrics.jsonl; an existing one is resumed with its saved config")
+    ap.add_argument("--new-run", action="store_true", help="start over: move an existing --logdir aside "
+                    "(<logdir>.prev-<time>) instead of resuming it")
     ap.add_argument("--deadline", type=float, help="stop after this many seconds (cloud.deadline_s)")
     ap.add_argument("--secure", metavar="DIR", help="identity folder of `selfdreamer-secure init` (DIR/cloud): "
                     "mTLS, access control, signed weights (transport.secure)")
-    ap.add_argument("--log-level", default="INFO")
+    cli.add_config_args(ap, algo=True, device=True)
     return ap.parse_args(argv)
 
 
+def flag_values(args) -> dict:
+    return {"cloud.workers": args.workers, "cloud.listen": args.listen, "env.task": args.task,
+            "cloud.logdir": args.logdir, "cloud.deadline_s": args.deadline, "transport.secure": args.secure,
+            "cloud.connect": tuple(args.connect) if args.connect else None}
+
+
 def build_config(args):
-    over = list(args.set)
-    flag = {"cloud.workers": args.workers, "cloud.listen": args.listen, "agent.algo": args.algo,
-            "cloud.logdir": args.logdir, "train.device": args.device, "transport.run_id": args.run_id,
-            "cloud.deadline_s": args.deadline, "transport.secure": args.secure}
-    over += [f"{k}={v}" for k, v in flag.items() if v is not None]
-    if args.connect:
-        over.append("cloud.connect=" + ",".join(args.connect))
-    return load_config(args.preset, file=args.config, overrides=over)
+    return cli.config_from_args(args, flag_values(args))
+
+
+def run_config(args, cfg):
+    """The config this start runs with: `cfg` for a new run, or the resumed run's (refusing what may not change)."""
+    from selfdreamer.common.config.resume import Command, open_run
+    values = {k: v for k, v in flag_values(args).items() if v is not None}
+    for flag, key in (("run_id", "transport.run_id"), ("algo", "agent.algo"), ("device", "train.device")):
+        if getattr(args, flag) is not None:
+            values[key] = getattr(args, flag)
+    command = Command(args.preset, args.config or None, values, tuple(args.set))
+    return open_run(cfg.cloud.logdir, cfg, command, program="selfdreamer-cloud", new_run=args.new_run)
+
+
+def print_config(argv) -> int:
+    """`selfdreamer-cloud config [--preset ...] [--set ...]`: the resolved config as YAML."""
+    import yaml
+    from selfdreamer.common.config import config_to_dict
+    ap = cli.parser("selfdreamer-cloud config", "Print the resolved config (YAML) and exit.")
+    ap.add_argument("--task")
+    cli.add_config_args(ap, algo=True, device=True)
+    args = ap.parse_args(argv)
+    try:
+        cfg = cli.config_from_args(args, {"env.task": args.task})
+    except ConfigError as exc:
+        return cli.fail("selfdreamer-cloud", exc)
+    sys.stdout.write(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    return 0
 
 
 def load_cloud_identity(folder: str):
@@ -110,22 +141,22 @@ def router_access_control(ident) -> str:
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["config"]:
+        return print_config(argv[1:])
     args = parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cli.setup_logging(args.log_level)
     try:
-        cfg = build_config(args)
-        from selfdreamer.protocol import keys
-        keys.check_id("run_id", cfg.transport.run_id)
-        for name, least in (("workers", 0), ("batch_workers", 0), ("prefetch", 1)):
-            if getattr(cfg.cloud, name) < least:
-                raise ValueError(f"cloud.{name}: must be >= {least}, got {getattr(cfg.cloud, name)}")
+        cfg = build_config(args)                     # everything is checked before anything is written
+        check_device(cfg.train.device)
         ident = load_cloud_identity(cfg.transport.secure) if cfg.transport.secure else None
         spec = session_spec(cfg, ident)
         signer = make_signer(ident) if ident is not None else None
-    except (ConfigError, ValueError, TransportError) as exc:
-        print(f"selfdreamer-cloud: {exc}", file=sys.stderr)
-        return 2
+        cfg, resumed = run_config(args, cfg)
+        if resumed:
+            log.info("resuming the run in %s with its saved config.yaml", cfg.cloud.logdir)
+    except (ConfigError, ValueError, TransportError, OSError) as exc:
+        return cli.fail("selfdreamer-cloud", exc)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

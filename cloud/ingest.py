@@ -25,23 +25,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from selfdreamer.common.config.tasks import canonical_task  # noqa: F401  (re-exported)
 from selfdreamer.protocol import Ack, EpisodeChunk, ProtocolError, decode, encode, keys
 from selfdreamer.protocol.netvalues import BUSY
 
 from .fairness import RATE, EdgeLimiter
 
 log = logging.getLogger(__name__)
-
-# The papers write cup_catch for ball_in_cup_catch (edge/tasks.py resolves it the same way).
-_TASK_ALIASES = {"cup_": "ball_in_cup_"}
-
-
-def canonical_task(name: str) -> str:
-    for alias, full in _TASK_ALIASES.items():
-        if name.startswith(alias):
-            return full + name[len(alias):]
-    return name
-
 
 @dataclass(frozen=True)
 class Rules:

@@ -174,8 +174,8 @@ def load_identity(folder: str) -> Identity:
     """Read and check one identity folder (DIR/cloud, DIR/edges/<id> or DIR/dashboard)."""
     folder = os.path.abspath(folder)
     if not os.path.isdir(folder):
-        raise IdentityError(f"{folder}: no such folder" if not os.path.exists(folder)
-                            else f"{folder}: not a folder")
+        raise IdentityError(f"identity folder {folder}: no such folder (make one with `selfdreamer-secure init`)"
+                            if not os.path.exists(folder) else f"identity folder {folder}: not a folder")
     ca_path, cert_path, key_path = (os.path.join(folder, n) for n in (CA, CERT, KEY))
     ca = _cert(ca_path)
     cert = _cert(cert_path)

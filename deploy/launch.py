@@ -292,7 +292,8 @@ def cmd_config(argv: list[str]) -> int:
 
 # ------------------------------------------------------------------------------------ probe
 def probe_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="selfdreamer-launch probe",
+    from selfdreamer.common.config.cli import Parser
+    p = Parser(prog="selfdreamer-launch probe",
                                 description="Exit 0 iff the named processes' liveliness tokens are visible "
                                             "(the compose healthcheck of the cloud).")
     p.add_argument("endpoint", help="a Zenoh router, e.g. tcp/127.0.0.1:7447")
@@ -305,7 +306,13 @@ def probe_parser() -> argparse.ArgumentParser:
 
 
 def cmd_probe(argv: list[str]) -> int:
-    args = probe_parser().parse_args(argv)
+    p = probe_parser()
+    args = p.parse_args(argv)
+    from selfdreamer.common.config.validate import check_endpoint
+    try:
+        check_endpoint("endpoint", args.endpoint)
+    except ValueError as exc:
+        p.error(str(exc))
     from .probe import probe
     ok, message = probe(args.endpoint, args.run, args.alive or ["cloud"], args.timeout, secure=args.secure)
     print(message)

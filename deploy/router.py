@@ -13,10 +13,8 @@ endpoint must be tls/ or quic/. The cloud then joins with `--connect tls/HOST:74
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import signal
-import sys
 import threading
 import time
 
@@ -24,7 +22,9 @@ from selfdreamer.protocol.transport import SessionSpec, Transport, TransportErro
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="selfdreamer-router", description=__doc__.splitlines()[0])
+    from selfdreamer.common.config import cli
+    from selfdreamer.common.config.validate import check_endpoint
+    ap = cli.parser("selfdreamer-router", __doc__.split("\n\n")[0])
     ap.add_argument("--listen", nargs="+", required=True, help="endpoints, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--connect", nargs="*", default=[], help="other routers of the mesh")
     ap.add_argument("--shared-memory", action="store_true", help="allow zenoh shared memory (same host)")
@@ -36,9 +36,12 @@ def main(argv=None) -> int:
     ap.add_argument("--secure", metavar="DIR", default="", help="the cloud's identity folder (DIR/cloud): mTLS "
                     "and access control from its identities; replaces the --tls-* options")
     ap.add_argument("--deadline", type=float, default=0.0, help="exit after this many seconds (0 = never)")
+    cli.add_log_level(ap)
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s router: %(message)s")
+    cli.setup_logging(args.log_level, name="router")
     try:
+        for ep in (*args.listen, *args.connect):
+            check_endpoint("--listen" if ep in args.listen else "--connect", ep)
         tls = dict(tls_root_ca=args.tls_root_ca, tls_certificate=args.tls_certificate,
                    tls_private_key=args.tls_private_key, tls_mtls=args.tls_mtls)
         if args.secure:
@@ -46,8 +49,7 @@ def main(argv=None) -> int:
         spec = SessionSpec(mode="router", listen=tuple(args.listen), connect=tuple(args.connect),
                            shared_memory=args.shared_memory, max_message_bytes=args.max_message_bytes, **tls)
     except (TransportError, ValueError) as exc:
-        print(f"router: {exc}", file=sys.stderr)
-        return 2
+        return cli.fail("selfdreamer-router", exc)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

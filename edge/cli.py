@@ -43,7 +43,7 @@ import zlib
 
 import numpy as np
 
-from selfdreamer.common.config import ConfigError, load_config
+from selfdreamer.common.config import ConfigError, cli
 from selfdreamer.common.config.net import check_secure_endpoints, session_kwargs
 from selfdreamer.protocol import EdgeStats, EvalRequest, EvalResult, ProtocolError, decode, encode, keys
 from selfdreamer.protocol.session import SessionSpec, TransportError
@@ -54,25 +54,23 @@ MAX_RETURN_ROWS = 50                   # EdgeStats.returns keeps the latest rows
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="selfdreamer-edge", description=__doc__.splitlines()[0])
-    ap.add_argument("--server", help="router endpoint, e.g. tcp/127.0.0.1:7447 (edge.server)")
-    ap.add_argument("--task", help="DMC task (env.task)")
-    ap.add_argument("--mask-period", type=int, help="keep every P-th frame (env.mask_period)")
-    ap.add_argument("--edge-id", help="unique id of this edge (default: edge-<hostname>)")
+    ap = cli.parser("selfdreamer-edge", __doc__.split("\n\n")[0])
+    ap.add_argument("--server", "--connect", dest="server", metavar="ENDPOINT",
+                    help="the router to connect to (edge.server; default: tcp/127.0.0.1:7447); "
+                         "--connect is the same")
+    ap.add_argument("--task", help="DMC task (env.task; default: cheetah_run); must match the cloud's")
+    ap.add_argument("--mask-period", type=int, metavar="P", help="keep every P-th frame (env.mask_period; default: 2)")
+    ap.add_argument("--edge-id", help="unique id of this edge (default: edge-<hostname>, or the --secure certificate's)")
     ap.add_argument("--seed", type=_seed, help="environment and exploration seed, or 'auto' for one derived "
                     "from the edge id, so that replicas differ (default: train.seed)")
     ap.add_argument("--episodes", type=int, help="run N training episodes, exit once all are acknowledged")
     ap.add_argument("--outbox", help="outbox folder (default: <tmp>/selfdreamer-outbox-<run>-<edge>)")
     ap.add_argument("--background", help="natural-background videos folder (turns them on)")
-    ap.add_argument("--preset", default="paper", help="config preset (must match the cloud's)")
-    ap.add_argument("--config", help="YAML config file")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-    ap.add_argument("--run-id", help="run id (transport.run_id); must match the cloud's")
     ap.add_argument("--deadline", type=float, help="give up after this many seconds (edge.deadline_s)")
     ap.add_argument("--summary", help="write the final counters here as JSON")
     ap.add_argument("--secure", metavar="DIR", help="this edge's identity folder from `selfdreamer-secure` "
                     "(DIR/edges/<edge-id>): mTLS, edge id from the certificate, signed weights only")
-    ap.add_argument("--log-level", default="INFO")
+    cli.add_config_args(ap)
     return ap.parse_args(argv)
 
 
@@ -86,16 +84,13 @@ def _seed(text: str):
 
 
 def build_config(args):
-    over = list(args.set)
-    flag = {"env.task": args.task, "env.mask_period": args.mask_period, "edge.edge_id": args.edge_id,
-            "edge.server": args.server, "edge.episodes": args.episodes, "edge.outbox": args.outbox,
-            "train.seed": None if args.seed == "auto" else args.seed, "transport.run_id": args.run_id,
-            "edge.deadline_s": args.deadline,
-            "transport.secure": args.secure}
-    over += [f"{k}={v}" for k, v in flag.items() if v is not None]
+    values = {"env.task": args.task, "env.mask_period": args.mask_period, "edge.edge_id": args.edge_id,
+              "edge.server": args.server, "edge.episodes": args.episodes, "edge.outbox": args.outbox,
+              "train.seed": None if args.seed == "auto" else args.seed, "edge.deadline_s": args.deadline,
+              "transport.secure": args.secure}
     if args.background:
-        over += ["env.natural_background=true", f"env.background_dir={args.background}"]
-    return load_config(args.preset, file=args.config, overrides=over)
+        values.update({"env.natural_background": True, "env.background_dir": args.background})
+    return cli.config_from_args(args, values)
 
 
 def load_edge_identity(cfg):
@@ -164,6 +159,7 @@ class EdgeProcess:
         self._last_eval_id = -1
         self.bad_messages = 0
         self.learner_wait_s = 0.0
+        self._mismatch_told = -1e9
         log.info("edge %s: task %s, P=%d, run %s, server %s, outbox %s (%d chunks waiting), fingerprint %s",
                  self.edge_id, self.env.task, self.env.period, self.run_id, e.server, outdir,
                  self.outbox.depth(), fp)
@@ -200,7 +196,8 @@ class EdgeProcess:
                "outbox_depth": self.outbox.depth(), "outbox_bytes": self.outbox.bytes(),
                "quarantined": self.outbox.quarantined, "backpressure_s": self.outbox.waited_s,
                "act_s": a.act_s, "env_s": a.env_s, "uptime_s": time.monotonic() - self.t0,
-               "bad_messages": self.bad_messages, "learner_wait_s": self.learner_wait_s}
+               "bad_messages": self.bad_messages, "learner_wait_s": self.learner_wait_s,
+               "architecture_mismatch": 1.0 if self.weights.mismatch else 0.0}
         out.update(self.weights.snapshot())             # weights_bytes, policy_version, swaps, ...
         net = self.net.counters.snapshot()
         out["net_bytes_out"], out["net_bytes_in"] = net["bytes_out"], net["bytes_in"]
@@ -264,6 +261,19 @@ class EdgeProcess:
         if told:
             self.learner_wait_s += time.monotonic() - t0
 
+    def _mismatched(self) -> bool:
+        """The cloud trains another architecture: collecting with a random policy would only feed it
+        off-policy data it cannot use well, so stop until matching weights arrive, and say why."""
+        why = self.weights.mismatch
+        if why is None:
+            return False
+        now = time.monotonic()
+        if now - self._mismatch_told > 30.0:
+            self._mismatch_told = now
+            log.error("not collecting training data: %s", why)
+        self.stop.wait(0.5)
+        return True
+
     def _out_of_time(self) -> bool:
         return self.stop.is_set() or time.monotonic() > self.deadline
 
@@ -277,6 +287,8 @@ class EdgeProcess:
                 req = None
             if req is not None:
                 self._run_eval(req)
+                continue
+            if self._mismatched():
                 continue
             self._wait_for_learner()
             res = self.actor.run_episode(self.stop)
@@ -326,8 +338,7 @@ class EdgeProcess:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cli.setup_logging(args.log_level)
     try:
         cfg = build_config(args)
         ident = load_edge_identity(cfg) if cfg.transport.secure else None
@@ -341,9 +352,8 @@ def main(argv=None) -> int:
             cfg = replace_path(cfg, "train.seed", zlib.crc32(cfg.edge.edge_id.encode()) % (1 << 31))
         # peer mode without a listener: open() never waits for the router, reconnects on its own
         spec = SessionSpec(mode="peer", connect=(cfg.edge.server,), **session_kwargs(cfg.transport, ident))
-    except (ConfigError, ProtocolError, ValueError, TransportError) as exc:
-        print(f"selfdreamer-edge: {exc}", file=sys.stderr)
-        return 2
+    except (ConfigError, ProtocolError, ValueError, TransportError, OSError) as exc:
+        return cli.fail("selfdreamer-edge", exc)
     from selfdreamer.protocol.transport import Transport
     import torch
     torch.set_num_threads(1)       # batch-1 inference: more threads only contend (6x slower on 2 cores)

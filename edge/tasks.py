@@ -6,8 +6,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-# The papers write `cup_catch` for ball_in_cup_catch (DreamerV2's `dmc_cup_catch`).
-DOMAIN_ALIASES = {"cup": "ball_in_cup"}
+from selfdreamer.common.config.tasks import canonical_task
 
 
 @dataclass(frozen=True)
@@ -37,10 +36,7 @@ def resolve_task(name: str) -> TaskSpec:
     """`cheetah_run` -> TaskSpec("cheetah", "run"); domains may contain underscores (ball_in_cup)."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"env.task: expected a DMC task name such as 'cheetah_run', got {name!r}")
-    for alias, domain in DOMAIN_ALIASES.items():
-        if name.startswith(alias + "_"):
-            name = domain + name[len(alias):]
-            break
+    name = canonical_task(name)           # the papers' cup_catch is ball_in_cup_catch
     table = {f"{d}_{t}": TaskSpec(d, t) for d, t in _suite().ALL_TASKS}
     if name not in table:
         close = difflib.get_close_matches(name, list(table), n=3, cutoff=0.5)

@@ -30,6 +30,7 @@ import threading
 import time
 from typing import Callable
 
+from selfdreamer.common.fsutil import atomic_write
 from selfdreamer.common.weights import WeightsMismatch, import_policy
 from selfdreamer.protocol import CloudStats, PolicyWeights, ProtocolError, decode, keys
 
@@ -55,6 +56,7 @@ class WeightsReceiver:
         self._loaded_version = -1          # newest version loaded (maybe not yet swapped in)
         self._announced = (-1, 0.0)        # (version, since) seen in CloudStats
         self.cloud_lag = (0.0, 0.0)        # (updates the learner owes, when heard) from CloudStats
+        self.mismatch: str | None = None   # why the cloud's weights cannot be used here (architecture)
         self._stop = threading.Event()
         self._fetch_now = threading.Event()
         self.counters = {"weights_bytes": 0, "weights_messages": 0, "weights_loaded": 0, "swaps": 0,
@@ -120,9 +122,10 @@ class WeightsReceiver:
             return False
         if weights.fingerprint != self.fingerprint:
             self._count(weights_refused=1)
-            log.error("refusing weights version %d: their architecture fingerprint %s differs from this "
-                      "edge's %s; start the edge with the cloud's --preset/--config/--set model options",
-                      weights.version, weights.fingerprint, self.fingerprint)
+            self.mismatch = (f"the cloud's weights (version {weights.version}) have architecture fingerprint "
+                             f"{weights.fingerprint}, this edge's is {self.fingerprint}: start the edge with the "
+                             "cloud's --preset/--config/--set model options")
+            log.error("refusing weights: %s", self.mismatch)
             return False
         with self._load_lock:
             if self._standby is None:
@@ -135,6 +138,7 @@ class WeightsReceiver:
                 return False
             self._loaded_version = weights.version
             self._ready = (self._standby, weights.version, weights.updates, time.time())
+            self.mismatch = None
         if self.state_file and weights.version > self._floor:
             self._floor = weights.version
             _write_floor(self.state_file, self.run_id, weights.version)
@@ -226,12 +230,7 @@ def _read_floor(path: str | None, run_id: str) -> int:
 
 
 def _write_floor(path: str, run_id: str, version: int) -> None:
-    tmp = f"{path}.tmp"
     try:
-        with open(tmp, "w") as fh:
-            json.dump({"run_id": run_id, "version": int(version)}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        atomic_write(path, json.dumps({"run_id": run_id, "version": int(version)}).encode())
     except OSError as exc:                      # the weights are loaded; only the record is missing
         log.error("could not record weights version %d in %s: %s", version, path, exc)

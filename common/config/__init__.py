@@ -18,10 +18,11 @@ from .schema import (
     TransportConfig,
 )
 from .load import config_from_dict, config_to_dict, load_config, replace_path, save_config
-from .presets import PRESETS
+from .presets import DEFAULT_PRESET, PRESETS
+from .validate import check_device, validate
 
 __all__ = [
     "AgentConfig", "BehaviorConfig", "CloudConfig", "Config", "ConfigError", "EdgeConfig", "EnvConfig",
-    "ModelConfig", "TrainConfig", "TransportConfig", "PRESETS", "config_from_dict", "config_to_dict",
-    "load_config", "replace_path", "save_config",
+    "ModelConfig", "TrainConfig", "TransportConfig", "DEFAULT_PRESET", "PRESETS", "check_device", "validate",
+    "config_from_dict", "config_to_dict", "load_config", "replace_path", "save_config",
 ]

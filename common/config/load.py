@@ -10,10 +10,9 @@ from typing import Any, Iterable
 
 import yaml
 
-from selfdreamer.protocol.messages import WEIGHT_DTYPES
-
-from .presets import PRESETS
+from .presets import DEFAULT_PRESET, PRESETS
 from .schema import Config, ConfigError
+from .validate import validate
 
 
 def _coerce(value: Any, typ: Any, key: str) -> Any:
@@ -119,24 +118,30 @@ def config_from_dict(values: dict) -> Config:
     return _build(Config, values)
 
 
-def load_config(preset: str = "paper", file: str | os.PathLike | None = None,
+def load_config(preset: str | None = None, file: str | os.PathLike | None = None,
                 overrides: Iterable[str] = (), values: dict | None = None) -> Config:
-    """Preset, then the YAML file (which may name its own preset), then `section.key=value` strings."""
+    """Preset, then the YAML file, then typed `values` ({"env.task": "walker_run", ...} or nested),
+    then `section.key=value` strings; validated (validate.py) and frozen.
+
+    A file may name its preset (`preset: small`); naming another with `preset=` is refused rather
+    than letting one silently win. Neither: DEFAULT_PRESET."""
     tree: dict = {}
     if file:
-        with open(file) as fh:
-            loaded = yaml.safe_load(fh) or {}
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"{file}: expected a mapping at the top level")
-        preset = loaded.get("preset", preset)
-        tree = loaded
+        tree = read_yaml(file)
+        saved = tree.get("preset")
+        if preset is not None and saved is not None and saved != preset:
+            raise ConfigError(f"preset: {os.fspath(file)} says {saved!r} and the command line says {preset!r} "
+                              "(allowed: one of them, or the same in both)")
+        preset = saved if saved is not None else preset
+    preset = DEFAULT_PRESET if preset is None else preset
     if preset not in PRESETS:
-        raise ConfigError(f"preset: unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+        raise ConfigError(f"preset: unknown preset {preset!r} (allowed: {', '.join(PRESETS)})")
     tree = _merge(_merge(PRESETS[preset], tree), {"preset": preset})
-    tree = _merge(tree, values or {})
+    for key, value in (values or {}).items():
+        tree = _set_path(tree, key, value) if "." in key else _merge(tree, {key: value})
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected section.key=value")
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
         key, raw = item.split("=", 1)
         tree = _set_path(tree, key.strip(), raw)
     tree = _derived_defaults(tree)
@@ -145,44 +150,40 @@ def load_config(preset: str = "paper", file: str | os.PathLike | None = None,
     return cfg
 
 
+def read_yaml(file) -> dict:
+    path = os.fspath(file)
+    try:
+        with open(path) as fh:
+            loaded = yaml.safe_load(fh) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config: no such file {path!r}") from None
+    except OSError as exc:
+        raise ConfigError(f"config: cannot read {path!r}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        where = getattr(exc, "problem_mark", None)
+        at = f" at line {where.line + 1}, column {where.column + 1}" if where is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"config: {path!r} is not valid YAML{at}: {problem}") from None
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"config: {path!r}: expected a mapping of sections at the top level, "
+                          f"got {type(loaded).__name__}")
+    return loaded
+
+
 def _derived_defaults(tree: dict) -> dict:
     """Values that follow from others unless given explicitly: TPC's posterior sees only the
-    image embedding (reference section 7), so `agent.algo=tpc` alone selects `rssm.posterior=embed`."""
-    if tree.get("agent", {}).get("algo") == "tpc" and "posterior" not in tree.get("model", {}).get("rssm", {}):
+    image embedding (reference section 7), so `agent.algo=tpc` alone selects `rssm.posterior=embed`;
+    the encoder reads the env's frames, so `env.image_size` alone sets `model.encoder.image_size`."""
+    model = tree.get("model", {})
+    if tree.get("agent", {}).get("algo") == "tpc" and "posterior" not in model.get("rssm", {}):
         tree = _set_path(tree, "model.rssm.posterior", "embed")
+    if "image_size" in tree.get("env", {}) and "image_size" not in model.get("encoder", {}):
+        tree = _set_path(tree, "model.encoder.image_size", tree["env"]["image_size"])
     return tree
 
 
 def replace_path(cfg: Config, path: str, value: Any) -> Config:
     return config_from_dict(_set_path(config_to_dict(cfg), path, value))
-
-
-def validate(cfg: Config) -> None:
-    from .agent import ALGOS
-    if cfg.agent.algo not in ALGOS:
-        raise ConfigError(f"agent.algo: unknown algorithm {cfg.agent.algo!r} (known: {', '.join(ALGOS)})")
-    if cfg.env.mask_period < 1:
-        raise ConfigError(f"env.mask_period: must be >= 1, got {cfg.env.mask_period}")
-    if cfg.env.mask_phase != 0:
-        # Algorithm 1 keeps step 1 (the reset frame), which every chunk's padding starts from; the
-        # wire format carries the phase so that other producers can declare theirs.
-        raise ConfigError(f"env.mask_phase: only 0 (Algorithm 1: the reset frame is kept) is supported, "
-                          f"got {cfg.env.mask_phase}")
-    if cfg.env.render not in ("faithful", "fast"):
-        raise ConfigError(f"env.render: expected 'faithful' or 'fast', got {cfg.env.render!r}")
-    if cfg.train.precision not in ("32", "bf16"):
-        raise ConfigError(f"train.precision: expected '32' or 'bf16', got {cfg.train.precision!r}")
-    c = cfg.cloud
-    for name, least in (("edge_max_in_flight", 0), ("edge_bytes_per_s", 0), ("edge_burst_bytes", 0),
-                        ("edge_table_size", 1)):
-        if not getattr(c, name) >= least:             # NaN fails too
-            raise ConfigError(f"cloud.{name}: must be >= {least}, got {getattr(c, name)}")
-    tls = [n for n in ("tls_root_ca", "tls_certificate", "tls_private_key") if getattr(cfg.transport, n)]
-    if cfg.transport.secure and (tls or cfg.transport.tls_mtls):
-        raise ConfigError(f"transport.secure: the identity folder replaces transport.tls_*; remove "
-                          f"transport.{(tls or ['tls_mtls'])[0]}")
-    if cfg.cloud.weights_dtype not in WEIGHT_DTYPES:
-        raise ConfigError(f"cloud.weights_dtype: expected one of {WEIGHT_DTYPES}, got {cfg.cloud.weights_dtype!r}")
 
 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:

@@ -5,6 +5,8 @@
 - `debug`: tests; milliseconds per update.
 """
 
+DEFAULT_PRESET = "small"       # every program's default: it runs on a laptop CPU
+
 PRESETS: dict[str, dict] = {
     "paper": {},
     "small": {
