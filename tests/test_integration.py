@@ -387,6 +387,6 @@ def test_5_edge_exit_status_resume_and_signals(tmp_path):
         t0 = time.monotonic()
         assert procs.stop("forever", 15) == 0 and time.monotonic() - t0 < 10
         procs.start("badcfg", ["selfdreamer.cloud.cli", "--preset", "nope", "--logdir", folder])
-        assert procs.wait("badcfg", 60) == 2 and "unknown preset" in procs.log("badcfg")
+        assert procs.wait("badcfg", 60) == 2 and "invalid choice: 'nope'" in procs.log("badcfg")
     finally:
         procs.close()

@@ -180,7 +180,8 @@ def test_receiver_keeps_latest_refuses_mismatch_and_swaps_between_steps(model, c
     assert not rx.offer(weights_bytes(cfg, fp, 2))                      # older than what we hold
     assert not rx.offer(b"junk")
     assert not rx.offer(weights_bytes(cfg, "0" * 20, 4))                # wrong architecture
-    assert "fingerprint 00000000000000000000 differs" in caplog.text
+    assert "fingerprint 00000000000000000000, this edge's is" in caplog.text
+    assert rx.mismatch and "--preset/--config/--set" in rx.mismatch
     assert not rx.offer(weights_bytes(cfg, fp, 5, run="other"))
     policy, version = rx.current()
     assert version == 3 and rx.updates == 30
