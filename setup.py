@@ -13,7 +13,7 @@ for layer in LAYERS:
 setup(
     packages=packages,
     package_dir=package_dir,
-    package_data={"selfdreamer.deploy": ["*.yaml", "*.json5", "Dockerfile", "static/*"],
+    package_data={"selfdreamer.deploy": ["*.yaml", "*.json5", "Dockerfile", "static/*", "static/vendor/*"],
                   "selfdreamer.protocol": ["README.md"]},
     include_package_data=True,
 )

@@ -37,8 +37,9 @@ from selfdreamer.benchmarks.table import print_table, write_json
 
 def synthetic_chunks(run: str, edge: str, n: int, steps: int, period: int, seed: int):
     from selfdreamer.protocol import EpisodeChunk, encode
+    from selfdreamer.protocol.masking import kept_steps
     rng = np.random.default_rng(seed)
-    kept = np.arange(0, steps, period, dtype=np.int32)
+    kept = kept_steps(0, steps, period)
     yy, xx = np.mgrid[0:64, 0:64]
     base = np.stack([yy * 4, xx * 4, (yy + xx) * 2], -1).astype(np.uint8)
     out = []

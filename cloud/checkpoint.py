@@ -3,6 +3,16 @@
     save_checkpoint(logdir / "checkpoint.pt", state, meta)     # tmp + fsync + rename + fsync dir
     state, meta = load_checkpoint(logdir / "checkpoint.pt")     # None when there is none
 
+    save_run(logdir, state, meta)                  # a run's checkpoint: the layout below, checked
+    state, meta = load_run(logdir, require=(...))  # None when the run has none yet
+
+The run layout is one for both training loops (the cloud's server.py and the single-process
+deploy/single.py): `<logdir>/checkpoint.pt`, whose state holds at least RUN_STATE ("learner":
+Learner.state_dict(), "rng": rng_state(...)) and whose meta at least RUN_META. A loop adds its own
+entries (the cloud: state "limiter" and "publisher", which it requires on load; the single loop:
+meta "pretrain_done", "last_eval", ..., read with defaults, so it resumes a cloud checkpoint too).
+The replay is never in it: it is rebuilt from `<logdir>/store`.
+
 torch.save/torch.load are used ONLY for these local files, which this process wrote itself, and
 loading uses weights_only=True, so a checkpoint cannot run code. Network data never comes here.
 The state may hold tensors, Python scalars, strings, None and dicts/lists/tuples of them (what
@@ -16,11 +26,12 @@ import io
 import json
 import os
 import random
-import tempfile
 from typing import Any
 
 import numpy as np
 import torch
+
+from selfdreamer.common.fsutil import atomic_write
 
 _SCALARS = (bool, int, float, str, bytes, type(None))
 
@@ -51,33 +62,6 @@ def _check(value: Any, where: str) -> Any:
     raise TypeError(f"checkpoint state {where}: unsupported type {type(value).__name__}")
 
 
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: str | os.PathLike, data: bytes) -> None:
-    """Write bytes so that `path` holds either the old or the new content, never a mix."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(folder)
-
-
 def save_checkpoint(path: str | os.PathLike, state: dict, meta: dict) -> None:
     """Atomically write {state, meta} to `path` (torch format) and meta to `path`.json."""
     json_text = json.dumps(meta, indent=1, sort_keys=True)      # fails early if meta is not JSON-able
@@ -98,6 +82,57 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise ValueError(f"{path}: not a selfdreamer checkpoint (top-level keys "
                          f"{sorted(blob) if isinstance(blob, dict) else type(blob).__name__})")
     return blob["state"], blob["meta"]
+
+
+# ----------------------------------------------------------------------------------- run layout
+CHECKPOINT = "checkpoint.pt"
+RUN_STATE = ("learner", "rng")
+RUN_META = {
+    "action_dim": "the policy's action dimension (the learner is built from it)",
+    "updates": "learner updates done",
+    "policy_steps": "policy steps in the replay (the store) when it was written",
+    "env_steps": "policy_steps x action_repeat",
+    "next_eval": "env step of the next evaluation",
+    "run_id": "the run the chunks belong to",
+    "time": "UNIX time it was written",
+}
+
+
+def checkpoint_path(logdir: str | os.PathLike) -> str:
+    return os.path.join(os.fspath(logdir), CHECKPOINT)
+
+
+def _missing(state: dict, meta: dict, require: tuple[str, ...] = ()) -> list[str]:
+    return [f"state[{k!r}]" for k in (*RUN_STATE, *require) if k not in state] + \
+           [f"meta[{k!r}]" for k in RUN_META if k not in meta]
+
+
+def save_run(logdir: str | os.PathLike, state: dict, meta: dict) -> None:
+    """Write a run's checkpoint; refuses (ValueError) one that lacks the layout's entries."""
+    path = checkpoint_path(logdir)
+    missing = _missing(state, meta)
+    if missing:
+        raise ValueError(f"{path}: a run checkpoint needs {', '.join(missing)}")
+    save_checkpoint(path, state, meta)
+
+
+def load_run(logdir: str | os.PathLike, map_location: str | torch.device = "cpu",
+             require: tuple[str, ...] = ()) -> tuple[dict, dict] | None:
+    """(state, meta) of the run in `logdir`, None if it has no checkpoint yet. A checkpoint in
+    another layout (an older version's), or without the state entries in `require`, is refused
+    with a ValueError that says what is missing and what to do."""
+    path = checkpoint_path(logdir)
+    loaded = load_checkpoint(path, map_location=map_location)
+    if loaded is None:
+        return None
+    state, meta = loaded
+    missing = _missing(state, meta, require)
+    if missing:
+        raise ValueError(f"{path}: cannot resume from it, it lacks {', '.join(missing)} (written by "
+                         f"an older version, or by a loop that does not keep that state). Move it "
+                         f"away to train the learner afresh on the replay of {os.fspath(logdir)}/store, "
+                         f"or start a new run folder.")
+    return state, meta
 
 
 # ----------------------------------------------------------------------------------- RNG state

@@ -5,8 +5,8 @@
         pub.publish(learner.policy, updates, env_steps, live_edges)
 
 Why a budget: the edge's share of the policy (encoder + RSSM + actor) is megabytes, an episode at
-P=2 is a fraction of one (notes/bandwidth-and-cost.md), so sending weights on a fixed clock makes
-the downlink, not the frames, the larger stream. Every edge receives every broadcast, so per edge
+P=2 is a fraction of one (benchmarks/results/link_budget.json), so sending weights on a fixed clock
+makes the downlink, not the frames, the larger stream. Every edge receives every broadcast, so per edge
 
     downlink = sum of the published message sizes (+ its share of `latest` replies)
     uplink   = chunk bytes stored / edges that sent them
@@ -33,6 +33,7 @@ import threading
 import time
 from collections import OrderedDict
 
+from selfdreamer.common.fsutil import atomic_write
 from selfdreamer.common.weights import export_policy
 from selfdreamer.protocol import PolicyWeights, encode, keys
 
@@ -164,9 +165,4 @@ def _read_version(path: str | None) -> int:
 
 
 def _write_version(path: str, version: int) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        fh.write(f"{version}\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, f"{version}\n".encode())

@@ -1,9 +1,10 @@
 """The training replay: episodes of kept frames, padded into training sequences when sampled.
 
 Only kept frames are held (memory grows with 1/P). A masked step i is padded with the frame of the
-last kept step <= i (Algorithm 1: o_t <- o_{t-1} when t mod P != 1). Because chunks start on kept
-steps, every step of a contiguous run from the episode's start has such a frame, even when a
-sampled sequence starts on a masked step (we look back before the window) or spans chunks.
+last kept step <= i (Algorithm 1: o_t <- o_{t-1} when t mod P != 1; the rule and the padding index
+are protocol/masking.py's). Because chunks start on kept steps, every step of a contiguous run
+from the episode's start has such a frame, even when a sampled sequence starts on a masked step
+(we look back before the window) or spans chunks.
 
 Chunks of one episode may arrive in any order; an episode is sampled only over the contiguous run
 of present steps that starts at its first step. Sampling follows the reference: a uniform episode
@@ -16,6 +17,7 @@ from collections import OrderedDict
 import numpy as np
 
 from selfdreamer.protocol import EpisodeChunk
+from selfdreamer.protocol.masking import kept_slot, kept_steps
 
 BATCH_KEYS = ("image", "action", "reward", "discount", "is_first")
 
@@ -31,8 +33,7 @@ class _Episode:
         self.task = chunk.task
         self.action_dim = int(chunk.actions.shape[1])
         self.frame_shape = tuple(chunk.frames.shape[1:])
-        steps = np.arange(self.steps)
-        self.kept = steps[(steps - self.phase) % self.period == 0].astype(np.int64)
+        self.kept = kept_steps(0, self.steps, self.period, self.phase).astype(np.int64)
         if not len(self.kept):
             raise ValueError(f"episode {self.episode_id}: no kept step in {self.steps} steps "
                              f"(period {self.period}, phase {self.phase})")
@@ -61,7 +62,7 @@ class _Episode:
         if self.present[first:first + count].any():
             raise ValueError(f"episode {self.episode_id} chunk {chunk.chunk_index}: steps "
                              f"[{first}, {first + count}) overlap steps already stored")
-        want_kept = self.kept[(self.kept >= first) & (self.kept < first + count)]
+        want_kept = kept_steps(first, count, self.period, self.phase)
         if not np.array_equal(np.asarray(chunk.kept_index, np.int64), want_kept) \
                 or len(chunk.frames) != len(want_kept):
             raise ValueError(f"episode {self.episode_id} chunk {chunk.chunk_index}: kept_index "
@@ -76,7 +77,7 @@ class _Episode:
         self.reward[sl] = chunk.rewards
         self.discount[sl] = chunk.discounts
         self.present[sl] = True
-        slots = np.searchsorted(self.kept, chunk.kept_index)
+        slots = kept_slot(np.asarray(chunk.kept_index, np.int64), self.period, self.phase)
         self.frames[slots] = chunk.frames
         self.frame_present[slots] = True
         self.chunk_indices.add(int(chunk.chunk_index))
@@ -97,7 +98,7 @@ class _Episode:
         """Steps [start, start+length) of the contiguous run, images padded from kept frames."""
         assert self.base <= start and start + length <= self.end, (start, length, self.base, self.end)
         idx = np.arange(start, start + length)
-        slots = np.searchsorted(self.kept, idx, side="right") - 1   # last kept step <= i
+        slots = kept_slot(idx, self.period, self.phase)             # last kept step <= i
         return {"image": self.frames[slots], "action": self.action[idx], "reward": self.reward[idx],
                 "discount": self.discount[idx], "is_first": idx == self.base}
 

@@ -30,17 +30,17 @@ import time
 import numpy as np
 import torch
 
-from selfdreamer.common.config import save_config
 from selfdreamer.common.config.net import train_ratio
 from selfdreamer.common.metrics import MetricsLogger
 from selfdreamer.common.weights import fingerprint
 from selfdreamer.protocol import CloudStats, EdgeStats, ProtocolError, decode, encode, keys
 
 from .agent import Learner
-from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import checkpoint_path, load_run, rng_state, save_run, set_rng_state
 from .evaluation import EvalTracker
 from .ingest import IngestService, Rules, canonical_task
 from .limiter import RateLimiter
+from .progress import CloudProgress
 from .publisher import WeightsPublisher
 from .batchworkers import BatchWorkers
 from .sampler import LocalBatches
@@ -135,7 +135,6 @@ class CloudServer:
         self.t0 = time.monotonic()
         self.deadline = self.t0 + deadline_s if deadline_s > 0 else float("inf")
         os.makedirs(logdir, exist_ok=True)
-        save_config(cfg, os.path.join(logdir, "config.yaml"))
         if cfg.train.threads > 0:
             torch.set_num_threads(cfg.train.threads)
         self.action_repeat = cfg.env.action_repeat
@@ -147,6 +146,8 @@ class CloudServer:
         self.limiter = RateLimiter(train_ratio(cfg), prefill=cfg.train.prefill // self.action_repeat,
                                    pretrain=cfg.train.pretrain)
         self.metrics = MetricsLogger(logdir)
+        self.progress = CloudProgress(cfg.train.steps, every_s=max(15.0, cfg.cloud.stats_every_s),
+                                      prefill=cfg.train.prefill)     # a progress line on stderr
         self.learner: Learner | None = None
         self.publisher: WeightsPublisher | None = None
         self.last_losses: dict[str, float] = {}
@@ -263,8 +264,8 @@ class CloudServer:
                  self.cfg.agent.algo, action_dim, self.device, fp)
 
     def _restore(self) -> None:
-        path = os.path.join(self.logdir, "checkpoint.pt")
-        loaded = load_checkpoint(path, map_location=self.device)
+        path = checkpoint_path(self.logdir)
+        loaded = load_run(self.logdir, map_location=self.device, require=("limiter", "publisher"))
         if loaded is None:
             return
         state, meta = loaded
@@ -292,7 +293,7 @@ class CloudServer:
                 "policy_version": self.publisher.version, "eval_request": self.eval.request_id,
                 "next_eval": self.next_eval, "run_id": self.run_id, "time": time.time(),
                 "edges_seen": sorted(self.edges_seen)}
-        save_checkpoint(os.path.join(self.logdir, "checkpoint.pt"), state, meta)
+        save_run(self.logdir, state, meta)
         self._last_ckpt_updates, self._last_ckpt_time = self.learner.updates, time.monotonic()
         log.info("checkpoint at update %d (%.2fs)", self.learner.updates, time.perf_counter() - t0)
 
@@ -343,6 +344,7 @@ class CloudServer:
         record = self.eval.poll()
         if record is not None:
             self.metrics.write({"env_step": self.env_steps(), "updates": self.updates, **record})
+            self.progress.on_eval(record)
             log.info("eval %d: return %.1f over %d episodes (policy v%d)", record["eval_request"],
                      record["eval_return"], record["eval_episodes"], record["eval_policy_version"])
         if self.eval.busy() or self.publisher is None or self.publisher.version == 0:
@@ -414,6 +416,9 @@ class CloudServer:
     def publish_stats(self) -> dict:
         rec, edges = self.record()
         self.metrics.write(rec)
+        with self._lock:
+            edge_counters = dict(self.edge_stats)
+        self.progress.on_stats(rec, edge_counters)
         counters = {k: float(v) for k, v in rec.items()
                     if isinstance(v, (int, float)) and not isinstance(v, bool) and not k.startswith("loss/")}
         losses = {k[5:]: float(v) for k, v in rec.items() if k.startswith("loss/")}

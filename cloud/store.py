@@ -29,6 +29,7 @@ import uuid
 from dataclasses import dataclass
 from typing import Iterator
 
+from selfdreamer.common.fsutil import fsync_dir
 from selfdreamer.protocol import EpisodeChunk, ProtocolError, decode, encode
 
 log = logging.getLogger(__name__)
@@ -80,14 +81,6 @@ class Entry:
     eval: bool
     size: int
     path: str
-
-
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -155,8 +148,8 @@ class ChunkStore:
                 seq = self._claim_seq(tmp, key, bool(chunk.eval))
         finally:
             os.unlink(tmp)
-        _fsync_dir(self._chunks)                      # durable before the caller acknowledges
-        _fsync_dir(self._order)
+        fsync_dir(self._chunks)                      # durable before the caller acknowledges
+        fsync_dir(self._order)
         with self._mutex:
             self._remember(Entry(seq, chunk.episode_id, chunk.chunk_index, bool(chunk.eval), len(raw),
                                  final))
@@ -165,7 +158,7 @@ class ChunkStore:
     def _duplicate(self) -> str:
         # Another process may have linked the file but not yet synced the directory: sync it, so
         # a "duplicate" acknowledgement never runs ahead of the first writer's durability.
-        _fsync_dir(self._chunks)
+        fsync_dir(self._chunks)
         return "duplicate"
 
     def _claim_seq(self, src: str, key: str, is_eval: bool) -> int:
@@ -283,7 +276,7 @@ class ChunkStore:
             is_eval = False           # it will be quarantined when iterated
         log.warning("chunk store %s: chunk %s had no order entry; appending it", self.root, key)
         seq = self._claim_seq(path, key, is_eval)
-        _fsync_dir(self._order)
+        fsync_dir(self._order)
         return seq, is_eval
 
     def _remove_dead_tmp(self) -> None:
@@ -336,7 +329,7 @@ class ChunkStore:
                     os.unlink(os.path.join(self._order, name))
             self._forget(key)
             self.quarantined += 1
-        _fsync_dir(self._chunks)
+        fsync_dir(self._chunks)
 
     def iter_chunks(self, include_eval: bool = True, after_seq: int = -1) -> Iterator[EpisodeChunk]:
         """Decoded chunks in arrival order; undecodable files are quarantined and skipped."""

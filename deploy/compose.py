@@ -15,9 +15,13 @@ translation is small and explicit:
   commands come from this interpreter's bin folder first, then PATH;
 - volumes: an argument or environment value under a volume's container path is rewritten to the
   host path (`/logdir/cloud` -> `<host logdir>/cloud`); relative host paths are relative to the
-  compose file's folder, as in Docker.
-Keys that only mean something to Docker (image, build, ports, networks, ...) are accepted and kept
-for display; a key nobody knows is an error, so a typo such as `depend_on` does not pass silently.
+  compose file's folder, as in Docker. A named volume (declared under the top-level `volumes:`) is
+  the folder `<logdir>/volumes/<name>`, the logdir being SD_LOGDIR (the launcher's --logdir,
+  default runs/local), so that it outlives a run as Docker's outlives `docker compose down`.
+Keys that only mean something to Docker (image, build, ports, shm_size, init, ...) are accepted and
+kept for display. Compose keys that would make a service run or see something else than under
+Docker (env_file, profiles, networks, extends, secrets, ...) are refused with the list of what is
+implemented, and so is a key nobody knows, so a typo such as `depend_on` does not pass silently.
 
 Hand-written here: the interpolation (no maintained Python package implements the compose
 spec's rules; it is one regex) and the checks. YAML is PyYAML (merge keys `<<:` included), the
@@ -43,14 +47,25 @@ class ComposeError(ValueError):
     """The compose file is wrong; the message names the file, the service and the key."""
 
 
-# Service keys acted on locally, and keys that only Docker uses (accepted, ignored by the launcher).
+# Service keys acted on locally, and keys that only Docker uses (accepted, ignored by the launcher:
+# they shape the container, not what its command does).
 LOCAL_KEYS = {"command", "entrypoint", "environment", "depends_on", "deploy", "scale", "restart",
               "healthcheck", "volumes", "stop_signal", "stop_grace_period", "working_dir"}
-DOCKER_KEYS = {"image", "build", "ports", "expose", "networks", "labels", "container_name", "hostname",
+DOCKER_KEYS = {"image", "build", "ports", "expose", "labels", "container_name", "hostname",
                "init", "ipc", "shm_size", "logging", "ulimits", "gpus", "runtime", "user", "tty",
                "stdin_open", "platform", "pull_policy", "tmpfs", "cap_add", "cap_drop", "devices",
-               "env_file", "extra_hosts", "profiles", "security_opt", "sysctls", "privileged"}
-TOP_KEYS = {"name", "services", "volumes", "networks", "configs", "secrets", "version"}
+               "extra_hosts", "security_opt", "sysctls", "privileged", "cpus", "mem_limit",
+               "mem_reservation", "pids_limit", "read_only"}
+# Compose keys the launcher does not implement and would change what a service runs or sees
+# (its environment, which services run, its network, its files): refused, not ignored.
+REFUSED_KEYS = {"env_file", "label_file", "profiles", "secrets", "configs", "network_mode", "networks",
+                "extends", "links", "external_links", "volumes_from", "dns", "dns_search", "dns_opt",
+                "domainname", "pid", "uts", "userns_mode", "cgroup", "cgroup_parent", "group_add",
+                "post_start", "pre_stop", "develop", "attach", "provider", "models", "use_api_socket"}
+TOP_KEYS = {"name", "services", "volumes", "networks", "version"}
+REFUSED_TOP_KEYS = {"configs", "secrets", "include", "models"}
+VOLUME_KEYS = {"name", "labels", "driver"}      # of a top-level named volume (driver: local only)
+VOLUME_NAME = re.compile(r"[a-zA-Z0-9][a-zA-Z0-9_.-]*")
 CONDITIONS = ("service_started", "service_healthy", "service_completed_successfully")
 RESTART_MODES = ("no", "always", "on-failure", "unless-stopped")
 REPLICA_VARS = ("SD_SERVICE", "SD_REPLICA", "SD_INSTANCE")
@@ -162,14 +177,19 @@ def load_project(path: str | os.PathLike, environ: Mapping[str, str] | None = No
         raise ComposeError(f"{path}: expected a mapping at the top level, got {type(raw).__name__}")
     env = base_env(raw, environ if environ is not None else os.environ)
     for key in raw:
+        if key in REFUSED_TOP_KEYS:
+            raise ComposeError(f"{path}: top-level {key!r} is not implemented by selfdreamer-launch "
+                               f"(implemented: {', '.join(sorted(TOP_KEYS))}, x-*)")
         if key not in TOP_KEYS and not str(key).startswith("x-"):
             raise ComposeError(f"{path}: unknown top-level key {key!r} (known: {', '.join(sorted(TOP_KEYS))})")
+    named = parse_named_volumes(interpolate_tree(raw.get("volumes"), env, f"{path}: volumes"), path,
+                                Path(env.get("SD_LOGDIR") or "runs/local").resolve() / "volumes")
     services_raw = raw.get("services")
     if not isinstance(services_raw, dict) or not services_raw:
         raise ComposeError(f"{path}: `services` must be a non-empty mapping")
     services = {}
     for name, body in services_raw.items():
-        services[name] = parse_service(str(name), body, path, env)
+        services[name] = parse_service(str(name), body, path, env, named)
     for name, n in (scale or {}).items():
         if name not in services:
             raise ComposeError(f"--scale {name}={n}: no service {name!r} (services: {', '.join(services)})")
@@ -194,13 +214,40 @@ def base_env(raw: dict, environ: Mapping[str, str]) -> dict[str, str]:
     return env
 
 
-def parse_service(name: str, body: Any, path: Path, env: dict) -> Service:
+def parse_named_volumes(value: Any, path: Path, base: Path) -> dict[str, str]:
+    """The top-level `volumes:`: name -> the host folder that stands for it locally."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ComposeError(f"{path}: volumes: expected a mapping of named volumes, got {value!r}")
+    out = {}
+    for name, spec in value.items():
+        name, spec = str(name), spec or {}
+        if not VOLUME_NAME.fullmatch(name) or not isinstance(spec, dict):
+            raise ComposeError(f"{path}: volumes.{name}: expected a volume name and a mapping, got {spec!r}")
+        for key, v in spec.items():
+            if (key not in VOLUME_KEYS and not str(key).startswith("x-")) or (key == "driver" and v != "local"):
+                raise ComposeError(f"{path}: volumes.{name}: {key}: {v!r} is not implemented by selfdreamer-launch "
+                                   f"(a named volume is the folder {base / name} locally; implemented: "
+                                   "name, labels, driver: local)")
+        out[name] = str(base / name)
+    return out
+
+
+def _implemented() -> str:
+    return (f"implemented: {', '.join(sorted(LOCAL_KEYS))}; accepted for Docker only: "
+            f"{', '.join(sorted(DOCKER_KEYS))}")
+
+
+def parse_service(name: str, body: Any, path: Path, env: dict, named: Mapping[str, str] | None = None) -> Service:
     where = f"{path}: services.{name}"
     if not isinstance(body, dict):
         raise ComposeError(f"{where}: expected a mapping, got {body!r}")
     for key in body:
+        if key in REFUSED_KEYS:
+            raise ComposeError(f"{where}: {key!r} is not implemented by selfdreamer-launch ({_implemented()})")
         if key not in LOCAL_KEYS | DOCKER_KEYS and not str(key).startswith("x-"):
-            raise ComposeError(f"{where}: unknown key {key!r}")
+            raise ComposeError(f"{where}: unknown key {key!r} ({_implemented()})")
     if "command" not in body:
         raise ComposeError(f"{where}: needs a `command` (the launcher runs it as a local process)")
     raw_command = as_argv(body["command"], f"{where}.command")
@@ -218,7 +265,7 @@ def parse_service(name: str, body: Any, path: Path, env: dict) -> Service:
         replicas=parse_replicas(body, where),
         restart=parse_restart(body, where),
         healthcheck=parse_healthcheck(body.get("healthcheck"), f"{where}.healthcheck"),
-        volumes=tuple(parse_volume(v, path, f"{where}.volumes") for v in body.get("volumes") or ()),
+        volumes=tuple(parse_volume(v, path, f"{where}.volumes", named or {}) for v in body.get("volumes") or ()),
         stop_signal=parse_signal(body.get("stop_signal", "SIGTERM"), f"{where}.stop_signal"),
         stop_grace_s=parse_duration(body.get("stop_grace_period", "10s"), f"{where}.stop_grace_period"),
         working_dir=body.get("working_dir"),
@@ -318,7 +365,7 @@ def parse_healthcheck(value: Any, where: str) -> Healthcheck | None:
                        dur.get("start_interval", 5.0))
 
 
-def parse_volume(value: Any, path: Path, where: str) -> Volume:
+def parse_volume(value: Any, path: Path, where: str, named: Mapping[str, str] | None = None) -> Volume:
     if isinstance(value, dict):
         source, target, ro = value.get("source"), value.get("target"), bool(value.get("read_only"))
     elif isinstance(value, str) and ":" in value:
@@ -329,7 +376,9 @@ def parse_volume(value: Any, path: Path, where: str) -> Volume:
     if not source or not target or not str(target).startswith("/"):
         raise ComposeError(f"{where}: needs a host source and an absolute container target, got {value!r}")
     if not (source.startswith(("/", ".", "~"))):
-        raise ComposeError(f"{where}: named volume {source!r}: the launcher needs a host path (./dir or /dir)")
+        if source not in (named or {}):
+            raise ComposeError(f"{where}: named volume {source!r} is not declared under the top-level `volumes:`")
+        return Volume(named[source], str(target), ro)
     host = Path(os.path.expanduser(source))
     return Volume(str(host if host.is_absolute() else (path.parent / host).resolve()), str(target), ro)
 

@@ -8,9 +8,11 @@
 #                        SD_SECURE=$PWD/secrets docker compose -f deploy/compose.secure.yaml up --build
 #
 # Each edge needs its own identity, and replicas of one service share their command line: the
-# launcher gives replica i the folder DIR/edges/edge-i; in Docker, SD_EDGE_ID picks the one folder
-# all replicas would share, so run one replica per service there (or run the edges on the robots,
-# each with its own DIR/edges/<id> folder: see the README).
+# launcher gives replica i the folder DIR/edges/edge-i (2 edges unless SD_EDGES says otherwise); in
+# Docker, SD_EDGE_ID picks the one folder all replicas would share, so Docker runs one replica
+# (SD_EDGES=1; a second one would find the outbox in use and exit), or run the edges on the robots,
+# each with its own DIR/edges/<id> folder: see the README. Its outbox, /outbox/<id> on the named
+# volume `outbox`, outlives `docker compose down`. The variables are those of compose.yaml.
 name: selfdreamer-secure
 
 x-selfdreamer:                    # read by selfdreamer-launch only (Docker ignores x- keys)
@@ -22,6 +24,7 @@ x-selfdreamer:                    # read by selfdreamer-launch only (Docker igno
     SD_CLOUD_HOST: localhost      # secure: a name in the cloud certificate's subjectAltName
     SD_BIND_HOST: 127.0.0.1
     SD_OUTBOX: /logdir/outbox
+    SD_EDGES: 2                   # edge-1 and edge-2 locally; one replica (SD_EDGE_ID) in Docker
 
 x-stack: &stack
   image: selfdreamer:latest
@@ -43,6 +46,11 @@ services:
       - selfdreamer-cloud
       - --preset
       - ${SD_PRESET:-small}
+      - --config=${SD_CONFIG:-}
+      - --algo
+      - ${SD_ALGO:-selfdreamer}
+      - --device
+      - ${SD_DEVICE:-cpu}
       - --run-id
       - ${SD_RUN:-default}
       - --set
@@ -72,6 +80,10 @@ services:
 
   edge:
     <<: *stack
+    volumes:
+      - ${SD_LOGDIR:-../runs/compose}:/logdir
+      - ${SD_SECURE:?set SD_SECURE to a folder made by selfdreamer-secure init}:/secure:ro   # secure
+      - outbox:/outbox
     command:
       - selfdreamer-edge
       - --server
@@ -80,6 +92,9 @@ services:
       - /secure/edges/${SD_INSTANCE:-${SD_EDGE_ID:-edge-1}}
       - --preset
       - ${SD_PRESET:-small}
+      - --config=${SD_CONFIG:-}
+      - --set
+      - agent.algo=${SD_ALGO:-selfdreamer}
       - --run-id
       - ${SD_RUN:-default}
       - --task
@@ -89,11 +104,11 @@ services:
       - --seed
       - ${SD_REPLICA:-auto}
       - --outbox
-      - ${SD_OUTBOX:-/tmp/selfdreamer-outbox}/${SD_INSTANCE:-edge}
+      - ${SD_OUTBOX:-/outbox}/${SD_INSTANCE:-${SD_EDGE_ID:-edge-1}}
       - --set
       - edge.max_cloud_lag=${SD_MAX_CLOUD_LAG:-50}
     deploy:
-      replicas: ${SD_EDGES:-2}
+      replicas: ${SD_EDGES:-1}
     depends_on:
       cloud:
         condition: service_healthy
@@ -121,3 +136,6 @@ services:
         condition: service_started
     restart: on-failure:3
     stop_grace_period: 5s
+
+volumes:
+  outbox: {}

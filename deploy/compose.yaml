@@ -6,6 +6,15 @@
 #
 # Both read this file. Knobs are environment variables with the defaults written below, e.g.
 #   SD_EDGES=4 SD_TASK=reacher_easy SD_PRESET=small docker compose -f deploy/compose.yaml up
+# (the launcher: -e SD_TASK=reacher_easy, --scale edge=4). SD_ALGO (selfdreamer | dreamerpro |
+# dreamer | tpc), SD_DEVICE (cpu | cuda), SD_CONFIG (a YAML config file for cloud and edges; a path
+# under /logdir is the same file in both worlds), SD_PRESET, SD_TASK, SD_MASK_PERIOD, SD_WORKERS
+# (ingest workers: 2 in Docker; the launcher's default follows the machine's cores).
+#
+# Edges: the launcher names replica i edge-i with seed i and outbox <logdir>/outbox/edge-i. Docker
+# gives replicas no index; the image's entrypoint gives them the same names, seeds and outboxes,
+# edge-N for the lowest slot N of the named volume `outbox` that no running edge holds, so an edge
+# keeps its id and its unsent chunks across `docker compose down` and `up` (`down -v` deletes them).
 # In Docker the services reach each other by service name (`cloud`) and listen on all interfaces
 # of their container, whose ports are published on the host's loopback (SD_PUBLISH_HOST=0.0.0.0
 # opens them to other machines). The launcher takes `x-selfdreamer.local-env` instead, so that on
@@ -20,7 +29,7 @@ x-selfdreamer:                    # read by selfdreamer-launch only (Docker igno
   local-env:
     SD_CLOUD_HOST: 127.0.0.1
     SD_BIND_HOST: 127.0.0.1
-    SD_OUTBOX: /logdir/outbox
+    SD_OUTBOX: /logdir/outbox     # edges' outboxes in the logdir (in Docker: the named volume)
 
 x-stack: &stack                   # what every service shares: one image, its environment, the logdir
   image: selfdreamer:latest
@@ -41,6 +50,11 @@ services:
       - selfdreamer-cloud
       - --preset
       - ${SD_PRESET:-small}
+      - --config=${SD_CONFIG:-}   # empty: none
+      - --algo
+      - ${SD_ALGO:-selfdreamer}
+      - --device                  # cuda: a CUDA build of torch (and in Docker a GPU for the container)
+      - ${SD_DEVICE:-cpu}
       - --run-id
       - ${SD_RUN:-default}
       - --set
@@ -68,12 +82,18 @@ services:
 
   edge:
     <<: *stack
+    volumes:                      # (a merge key does not merge lists: the logdir again)
+      - ${SD_LOGDIR:-../runs/compose}:/logdir
+      - outbox:/outbox            # Docker: a named volume; the launcher: <logdir>/volumes/outbox
     command:
       - selfdreamer-edge
       - --server
       - tcp/${SD_CLOUD_HOST:-cloud}:${SD_ZENOH_PORT:-7447}
       - --preset                  # the same model as the cloud's, or weights are refused
       - ${SD_PRESET:-small}
+      - --config=${SD_CONFIG:-}
+      - --set                     # TPC's model differs (rssm.posterior): the edge builds the same
+      - agent.algo=${SD_ALGO:-selfdreamer}
       - --run-id
       - ${SD_RUN:-default}
       - --task
@@ -81,11 +101,11 @@ services:
       - --mask-period
       - ${SD_MASK_PERIOD:-2}
       - --edge-id
-      - ${SD_INSTANCE:-}          # the launcher's edge-1, edge-2, ...; in Docker empty = from the host name
-      - --seed                    # replicas must not replay each other's episodes; Docker has no
-      - ${SD_REPLICA:-auto}       # replica index, so there the seed comes from the edge id (host name)
-      - --outbox                  # per replica: the container's own /tmp in Docker, the logdir locally
-      - ${SD_OUTBOX:-/tmp/selfdreamer-outbox}/${SD_INSTANCE:-edge}
+      - ${SD_INSTANCE:-}          # the launcher's edge-1, edge-2, ...; in Docker empty: the entrypoint's edge-N
+      - --seed                    # replicas must not replay each other's episodes: i for edge-i (in Docker
+      - ${SD_REPLICA:-auto}       # the entrypoint's N; without it, derived from the edge id)
+      - --outbox                  # per replica: <logdir>/outbox/edge-i locally, /outbox/edge-N in Docker
+      - ${SD_OUTBOX:-/outbox}/${SD_INSTANCE:-edge}
       - --set                     # pause between episodes while the learner owes more updates than
       - edge.max_cloud_lag=${SD_MAX_CLOUD_LAG:-50}   # this: a CPU learner then still trains at the
                                   # train ratio on data from recent policies (0 = never pause)
@@ -116,3 +136,6 @@ services:
         condition: service_started   # it serves at once and connects when the router is up
     restart: on-failure:3
     stop_grace_period: 5s
+
+volumes:
+  outbox: {}                      # the edges' unsent chunks; kept by `docker compose down`

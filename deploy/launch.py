@@ -78,6 +78,7 @@ def environment(args) -> dict[str, str]:
     env = dict(os.environ)
     env.update(dict(args.env))
     env["SD_LOGDIR"] = str(Path(args.logdir).resolve())
+    env.setdefault("SD_WORKERS", str(max(1, min(4, (os.cpu_count() or 2) // 4))))   # ingest workers: cores/4, 1..4
     if args.secure:
         env["SD_SECURE"] = str(Path(args.secure).resolve())
     if args.compose is None:

@@ -6,9 +6,14 @@
 Reads what the run left in its logdir:
 - `stats.jsonl`: every EdgeStats / CloudStats message the launcher received (one JSON object per
   line with `kind` "edge" or "cloud"), for the per-edge bandwidth, policy versions and losses;
-- `metrics.jsonl` files below the logdir (the cloud's, common/metrics.py), for returns and learner
-  counters logged against env steps (any numeric `*return*` key next to `env_step`).
-Either may be missing; the report says what it had. The launcher writes it at shutdown.
+- `metrics.jsonl` files below the logdir (the cloud's, common/metrics.py; or the single-process
+  loop's): `train_return` at `env_step` in its stats records, `eval_return` +- `eval_return_std` at
+  `eval_env_step` in its eval records, and the cloud's counters (policy version, updates, bytes
+  stored, downlink, `loss/*`) against time.
+Either may be missing. A cloud-only logdir (the edges ran elsewhere: no stats.jsonl) gets its curves
+from metrics.jsonl alone; only the savings factor needs the edges' raw byte counts. The report says
+what it had. The launcher writes it at shutdown. Only the named return fields are drawn as returns
+(never `train_return_policy_version` or `eval_policy_version`, which are versions).
 """
 from __future__ import annotations
 
@@ -52,14 +57,31 @@ def load(logdir: Path) -> dict:
         elif rec.get("kind") == "cloud":
             cloud.append(rec)
     metrics_files = sorted(p for p in logdir.rglob("metrics.jsonl") if p.is_file())
-    metrics = [r for p in metrics_files for r in read_jsonl(p)]
-    times = [r["time"] for r in stats if isinstance(r.get("time"), (int, float))]
+    metrics = sorted((r for p in metrics_files for r in read_jsonl(p) if isinstance(r, dict)),
+                     key=lambda r: r["time"] if _num(r.get("time")) else 0.0)
+    times = [r["time"] for r in stats + metrics if _num(r.get("time"))]
     return {"edges": dict(sorted(edges.items())), "cloud": cloud, "metrics": metrics,
             "metrics_files": metrics_files, "t0": min(times) if times else 0.0}
 
 
-def _returns(data: dict) -> tuple[dict, list, list]:
-    """Train rows per edge, eval (env_step, mean) points, and return curves from metrics.jsonl."""
+def _num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_eval(rec: dict) -> bool:
+    return rec.get("kind") == "eval" or (rec.get("kind") is None and _num(rec.get("eval_return")))
+
+
+def stats_records(data: dict) -> list[dict]:
+    """The metrics.jsonl records of the learner's counters: the cloud's kind "stats", or the
+    single-process loop's progress records (no kind, no summary)."""
+    return [r for r in data["metrics"] if _num(r.get("time")) and not _is_eval(r)
+            and (r.get("kind") == "stats" or (r.get("kind") is None and "summary" not in r))]
+
+
+def _returns(data: dict) -> tuple[dict, list, list, list]:
+    """Train rows per edge, eval (env_step, mean, std) from the edges' rows, and from metrics.jsonl
+    the train curve (env_step, train_return) and the evaluations (eval_env_step, mean, std)."""
     train: dict[str, dict] = defaultdict(dict)
     evals: dict[float, list] = defaultdict(list)
     for edge, recs in data["edges"].items():
@@ -74,14 +96,18 @@ def _returns(data: dict) -> tuple[dict, list, list]:
                     evals[step].append(ret)
                 else:
                     train[edge][step] = ret
-    eval_pts = sorted((s, sum(v) / len(v)) for s, v in evals.items())
-    curves = defaultdict(list)
+    eval_pts = sorted((s, sum(v) / len(v), math.sqrt(sum((r - sum(v) / len(v)) ** 2 for r in v) / len(v)))
+                      for s, v in evals.items())
+    cloud_train, cloud_eval = [], {}
     for rec in data["metrics"]:
-        step = rec.get("env_step")
-        for key, value in rec.items():
-            if "return" in key and isinstance(value, (int, float)) and isinstance(step, (int, float)):
-                curves[key].append((step, value))
-    return train, eval_pts, dict(curves)
+        if _is_eval(rec):
+            step = rec.get("eval_env_step", rec.get("env_step"))
+            if _num(step) and _num(rec.get("eval_return")):
+                std = rec.get("eval_return_std")
+                cloud_eval[step] = (step, rec["eval_return"], std if _num(std) else 0.0)
+        elif _num(rec.get("env_step")) and _num(rec.get("train_return")):
+            cloud_train.append((rec["env_step"], rec["train_return"]))
+    return train, eval_pts, sorted(cloud_train), sorted(cloud_eval.values())
 
 
 def figure(data: dict):
@@ -97,11 +123,25 @@ def figure(data: dict):
     def minutes(recs):
         return [(r["time"] - t0) / 60 for r in recs]
 
+    # the cloud's own records: CloudStats the launcher received, else its metrics.jsonl (cloud-only)
+    mstats = stats_records(data)
+    cloud = data["cloud"] or [{"time": r["time"], "counters": {k: v for k, v in r.items() if _num(v)},
+                               "losses": {k[5:]: v for k, v in r.items() if k.startswith("loss/") and _num(v)}}
+                              for r in mstats]
+
+    def cloud_line(ax, key, style, label, **kw):
+        pts = [((r["time"] - t0) / 60, r["counters"][key]) for r in cloud if _num(r["counters"].get(key))]
+        if pts:
+            ax.plot(*zip(*pts), style, label=label, **kw)
+
     ax = axes[0, 0]
     for e, recs in data["edges"].items():
         c = [r["counters"] for r in recs]
         ax.plot(minutes(recs), [x.get("raw_bytes", math.nan) for x in c], "--", color=col[e], label=f"{e} raw")
         ax.plot(minutes(recs), [x.get("wire_bytes", math.nan) for x in c], "-", color=col[e], label=f"{e} wire")
+    if not data["edges"]:               # cloud-only: what the cloud received and stored (wire bytes)
+        cloud_line(ax, "bytes_stored", "-", "cloud: chunks stored (wire)", color="tab:blue")
+        cloud_line(ax, "bytes_received", ":", "cloud: bytes received", color="tab:gray")
     _style(ax, "Uplink: raw vs on the wire (cumulative)", "minutes", "bytes", log=True)
 
     ax = axes[0, 1]
@@ -110,29 +150,35 @@ def figure(data: dict):
                for r in recs if r["counters"].get("wire_bytes") and "raw_bytes" in r["counters"]]
         if pts:
             ax.plot(*zip(*pts), color=col[e], label=e)
-    _style(ax, "Savings factor raw / wire", "minutes", "x")
+    _style(ax, "Savings factor raw / wire", "minutes", "x",
+           empty="no data" if data["edges"] else "no data: the edges count raw bytes\n(stats.jsonl of a launcher)")
 
     ax = axes[0, 2]
     for e, recs in data["edges"].items():
         c = [r["counters"] for r in recs]
         ax.plot(minutes(recs), [x.get("weights_bytes", math.nan) for x in c], "-", color=col[e], label=f"{e} weights")
         ax.plot(minutes(recs), [x.get("wire_bytes", math.nan) for x in c], ":", color=col[e], label=f"{e} uplink")
+    if not data["edges"]:
+        cloud_line(ax, "downlink_bytes_per_edge", "-", "weights sent per edge", color="tab:blue")
+        cloud_line(ax, "uplink_bytes_per_edge", ":", "uplink stored per edge", color="tab:blue")
     _style(ax, "Downlink weights vs uplink wire (cumulative)", "minutes", "bytes", log=True)
 
     ax = axes[1, 0]
-    train, eval_pts, curves = _returns(data)
+    train, eval_pts, cloud_train, cloud_eval = _returns(data)
     for e, rows in train.items():
         if rows:
             ax.plot(*zip(*sorted(rows.items())), ".", color=col.get(e), label=f"{e} train", alpha=0.7)
-    if eval_pts:
-        ax.plot(*zip(*eval_pts), "o-", color="black", label="eval (mean)")
-    for key, pts in curves.items():
-        if not (train or eval_pts):          # the edges' own rows take precedence when present
-            ax.plot(*zip(*sorted(pts)), "-", label=key)
+    if cloud_train and not any(train.values()):       # the edges' own episodes take precedence
+        ax.plot(*zip(*cloud_train), ".-", color="tab:blue", lw=0.8, ms=3, label="train (cloud mean)")
+    evals = cloud_eval or eval_pts                    # the cloud's eval records, else the edges' rows
+    if evals:
+        xs, mean, std = (list(v) for v in zip(*evals))
+        ax.fill_between(xs, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                        color="black", alpha=0.15, lw=0, label="eval ± std")
+        ax.plot(xs, mean, "o-", color="black", label="eval (mean)")
     _style(ax, "Returns against env steps", "env steps", "return")
 
     ax = axes[1, 1]
-    cloud = data["cloud"]
     if cloud:
         ax.plot(minutes(cloud), [r["counters"].get("policy_version", math.nan) for r in cloud], color="black",
                 lw=2.5, label="cloud policy version")
@@ -163,7 +209,7 @@ def pick_losses(names) -> list[str]:
     return sorted(pool, key=lambda n: (rank.get(n, len(rank)), n))[:8]
 
 
-def _style(ax, title: str, xlabel: str, ylabel: str, log: bool = False) -> None:
+def _style(ax, title: str, xlabel: str, ylabel: str, log: bool = False, empty: str = "no data") -> None:
     ax.set_title(title, fontsize=11)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -173,7 +219,7 @@ def _style(ax, title: str, xlabel: str, ylabel: str, log: bool = False) -> None:
     if ax.get_lines():
         ax.legend(fontsize=8, loc="best")
     else:
-        ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes, color="grey")
+        ax.text(0.5, 0.5, empty, ha="center", va="center", transform=ax.transAxes, color="grey")
 
 
 def summary_rows(data: dict) -> list[list[str]]:
@@ -181,7 +227,7 @@ def summary_rows(data: dict) -> list[list[str]]:
     for e, recs in data["edges"].items():
         c = recs[-1]["counters"]
         raw, wire = c.get("raw_bytes"), c.get("wire_bytes")
-        rows.append([e, human(c.get("steps")), human(c.get("episodes")), human_bytes(raw), human_bytes(wire),
+        rows.append([e, human(c.get("env_steps", c.get("steps"))), human(c.get("episodes")), human_bytes(raw), human_bytes(wire),
                      f"{raw / wire:.1f}x" if raw and wire else "-", human_bytes(c.get("weights_bytes")),
                      human(c.get("policy_version"))])
     return rows
@@ -197,7 +243,11 @@ def write_report(logdir: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
     plt.close(fig)
     png.write_bytes(buf.getvalue())
-    cloud_last = data["cloud"][-1]["counters"] if data["cloud"] else {}
+    mstats = stats_records(data)
+    cloud_last = (data["cloud"][-1]["counters"] if data["cloud"] else
+                  {k: v for k, v in mstats[-1].items() if _num(v) and k != "time" and not k.startswith("loss/")}
+                  if mstats else {})
+    nostats = " (no stats.jsonl: the edges ran elsewhere)" if data["metrics"] and not data["edges"] else ""
     head = ["edge", "env steps", "episodes", "raw", "wire", "savings", "weights in", "policy"]
     table = "".join(f"<th>{h}</th>" for h in head)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(v)}</td>" for v in row) + "</tr>"
@@ -212,8 +262,8 @@ td,th{{border:1px solid #ddd;padding:4px 10px;text-align:right}}th{{background:#
 </head><body><h1>SelfDreamer run report</h1>
 <p>{html.escape(str(logdir))}, written {time.strftime('%Y-%m-%d %H:%M:%S')}: {counts}.</p>
 <img alt="bandwidth and return curves" src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}">
-<h2>Edges at the end</h2><table><tr>{table}</tr>{body or '<tr><td colspan="8">no edge statistics</td></tr>'}</table>
-<h2>Cloud counters at the end</h2><ul>{cloud_items or '<li>no cloud statistics</li>'}</ul>
+<h2>Edges at the end</h2><table><tr>{table}</tr>{body or f'<tr><td colspan="8">no edge statistics{nostats}</td></tr>'}</table>
+<h2>Cloud counters at the end{' (metrics.jsonl)' if cloud_last and not data['cloud'] else ''}</h2><ul>{cloud_items or '<li>no cloud statistics</li>'}</ul>
 <p>Sources: {html.escape(', '.join(sources))}</p></body></html>"""
     out = logdir / "report.html"
     out.write_text(page)

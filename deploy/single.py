@@ -10,14 +10,17 @@ The schedule, in env steps (simulator steps) like the reference:
      updates on batches sampled from the replay; every train.eval_every env steps (and first right
      after pretraining, and at the end) train.eval_eps episodes with the policy's mode on the eval
      environment (fixed seeds, the eval background folder).
-Every finished episode goes the distributed cloud's way: its chunks are encoded, decoded and
-validated, written to the ChunkStore, then added to the Replay. So this is the reference against
-which the distributed system is checked.
+The episodes are played by the edge's own Actor (edge/actor.py) on the learner's policy, and
+every finished training episode goes the distributed cloud's way: its chunks are encoded, then,
+in place of the outbox and the uplink, decoded and validated (the cloud's ingest rules), written
+to the ChunkStore and added to the Replay (ReplaySink). Evaluation episodes are not uploaded, as
+on an edge. So this is the reference against which the distributed system is checked.
 
 The logdir holds config.yaml (written at the start; a later start with the same logdir resumes:
 the saved config is used, the replay is rebuilt from store/, the learner, counters and RNG come
-from checkpoint.pt), metrics.jsonl, tb/ (TensorBoard) and store/. An interrupted episode is lost,
-as an edge's unsent episode would be; env_step counts only what the store holds.
+from checkpoint.pt, in the cloud's layout: cloud/checkpoint.py), metrics.jsonl, tb/ (TensorBoard)
+and store/. An interrupted episode is lost, as an edge's unsent episode would be; env_step counts
+only what the store holds.
 """
 from __future__ import annotations
 
@@ -27,162 +30,127 @@ import logging
 import math
 import os
 import sys
+import threading
 import time
 from collections import defaultdict
-from typing import Callable
 
 import numpy as np
 import torch
 
 from selfdreamer.cloud.agent import Learner
-from selfdreamer.cloud.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from selfdreamer.cloud.checkpoint import load_run, rng_state, save_run, set_rng_state
+from selfdreamer.cloud.ingest import Rules, canonical_task, check_chunk
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import Config, config_to_dict, load_config, replace_path, save_config
 from selfdreamer.common.metrics import MetricsLogger
-from selfdreamer.common.policy import policy_step
+from selfdreamer.edge.actor import Actor, RandomPolicyOnly
 from selfdreamer.edge.env import MaskedEnv
-from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder
-from selfdreamer.protocol import EpisodeChunk, decode, encode
+from selfdreamer.edge.episode import EpisodeMeta
+from selfdreamer.protocol import EpisodeChunk, decode
+
+from selfdreamer.common.config import ConfigError, check_device, cli  # noqa: E402
+from selfdreamer.common.config.resume import Command, open_run  # noqa: E402
 
 log = logging.getLogger("selfdreamer.train")
 
 RUN_ID = "single"
 EDGE_ID = "local"
-CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.yaml"
-
-# An actor maps (step, is_first) to an action; `version` is what the chunks record.
-ActFn = Callable[[object], np.ndarray]
 
 
 # ----------------------------------------------------------------------------------- configuration
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="selfdreamer-train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--logdir", required=True, help="run folder; an existing one is resumed")
-    p.add_argument("--preset", default="small", help="paper | small | debug (default small)")
-    p.add_argument("--config", default=None, help="YAML file merged over the preset")
-    p.add_argument("--task", default=None, help="DMC task, e.g. reacher_easy (env.task)")
-    p.add_argument("--algo", default=None, help="selfdreamer | dreamerpro | dreamer | tpc (agent.algo)")
-    p.add_argument("--mask-period", type=int, default=None, help="P, keep every P-th frame (env.mask_period)")
+    p = cli.parser("selfdreamer-train", __doc__.split("\n\n")[0])
+    p.add_argument("--logdir", required=True, help="run folder; an existing one is resumed with its saved config")
+    p.add_argument("--new-run", action="store_true", help="move an existing --logdir aside and start over")
+    p.add_argument("--task", default=None, help="DMC task, e.g. reacher_easy (env.task; default: cheetah_run)")
+    p.add_argument("--mask-period", type=int, default=None, metavar="P",
+                   help="keep every P-th frame (env.mask_period; default: 2)")
     p.add_argument("--steps", type=int, default=None, help="env-step budget (train.steps)")
-    p.add_argument("--device", default=None, help="cpu | cuda (train.device)")
-    p.add_argument("--seed", type=int, default=None, help="train.seed")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="any config value, e.g. --set train.batch=8 (repeatable)")
+    p.add_argument("--seed", type=int, default=None, help="train.seed (default: 0)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    cli.add_config_args(p, algo=True, device=True)
     return p
 
 
-def _flag_overrides(args) -> list[str]:
-    flags = {"env.task": args.task, "agent.algo": args.algo, "env.mask_period": args.mask_period,
-             "train.steps": args.steps, "train.device": args.device, "train.seed": args.seed}
-    return [f"{k}={v}" for k, v in flags.items() if v is not None] + list(args.overrides)
+def flag_values(args) -> dict:
+    return {"env.task": args.task, "env.mask_period": args.mask_period, "train.steps": args.steps,
+            "train.seed": args.seed, "agent.algo": args.algo, "train.device": args.device,
+            "transport.run_id": args.run_id}
 
 
-# Values a resumed run may change: the budget and where it runs, not what it learns.
-RESUMABLE = ("train.steps", "train.device", "train.threads")
-
-
-def prepare_logdir(logdir: str, cfg: Config, overrides: list[str] = ()) -> tuple[Config, bool]:
-    """New run: save cfg to logdir/config.yaml. Existing run: return the saved config, with only
-    the RESUMABLE keys taken from `overrides` (others that differ are reported and ignored)."""
-    path = os.path.join(logdir, CONFIG)
-    if not os.path.exists(path):
-        os.makedirs(logdir, exist_ok=True)
-        save_config(cfg, path)
-        return cfg, False
-    saved = load_config(file=path)
-    for item in overrides:
-        key, value = item.split("=", 1)
-        if key in RESUMABLE:
-            saved = replace_path(saved, key, value)
-    changed = _diff(config_to_dict(saved), config_to_dict(cfg))
-    ignored = [k for k in changed if k not in RESUMABLE]
-    if ignored:
-        log.warning("resuming %s with its saved config.yaml, which differs from this command's "
-                    "settings in: %s (only %s may change on resume)", logdir, ", ".join(ignored),
-                    ", ".join(RESUMABLE))
-    return saved, True
-
-
-def _diff(a: dict, b: dict, prefix: str = "") -> list[str]:
-    out = []
-    for k in sorted(set(a) | set(b)):
-        key = f"{prefix}{k}"
-        if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
-            out += _diff(a[k], b[k], key + ".")
-        elif a.get(k) != b.get(k):
-            out.append(key)
-    return out
+def prepare_logdir(logdir: str, cfg: Config, overrides: list[str] = (), command=None,
+                   new_run: bool = False) -> tuple[Config, bool]:
+    """New run: save cfg to logdir/config.yaml. Existing run: its saved config, with the command's
+    changes that a resume allows (common/config/resume.py); others are refused (ConfigError)."""
+    command = command or Command(overrides=tuple(overrides))
+    return open_run(logdir, cfg, command, program="selfdreamer-train", new_run=new_run)
 
 
 # ----------------------------------------------------------------------------------- acting
-def random_actor(action_dim: int, rng: np.random.Generator) -> ActFn:
-    def act(step):
-        return rng.uniform(-1.0, 1.0, action_dim).astype(np.float32)
-    return act
+class LearnerWeights:
+    """The Actor's weights source in one process: the learner's own policy, no copy and no transport.
+    (None, -1), uniform random actions, until `acting` is set (after prefill); then the policy and
+    its version, the updates done, which the Actor reads between steps, so a chunk records the
+    oldest updates that acted in it while training goes on inside the episode."""
+
+    def __init__(self, learner: Learner, acting: bool = False):
+        self.learner, self.acting = learner, acting
+
+    def current(self) -> tuple[object, int]:
+        return (self.learner.policy, self.learner.updates) if self.acting else (None, -1)
 
 
-def policy_actor(policy, sample: bool) -> ActFn:
-    """The shared inference function on the padded observation, carry kept between calls."""
-    carry = [None]
+class ReplaySink:
+    """The Actor's outbox in one process: an encoded chunk goes the cloud's ingest way at once,
+    decoded and validated (the protocol, then cloud.ingest's rules), stored durably in the
+    ChunkStore, then added to the Replay. It never fills, so the Actor never waits on it."""
 
-    def act(step):
-        obs = np.array(step.obs[None])               # the env's frame is read-only; torch wants writable
-        carry[0], action = policy_step(policy, carry[0], obs, np.array([step.is_first]), sample)
-        return action[0]
-    return act
+    def __init__(self, store: ChunkStore, replay: Replay, rules: Rules):
+        self.store, self.replay, self.rules = store, replay, rules
+        self.seconds = 0.0                # time spent here (inside Actor.run_episode)
 
+    def wait_for_room(self, size: int, stop=None, timeout: float | None = None) -> bool:
+        return True
 
-@dataclasses.dataclass
-class Episode:
-    chunks: list[EpisodeChunk]
-    ret: float
-    policy_steps: int
-    env_steps: int
-
-
-def run_episode(env: MaskedEnv, act: ActFn, meta: EpisodeMeta, chunk_steps: int,
-                version: Callable[[], int], on_step: Callable[[object], None] | None = None) -> Episode:
-    """One episode of Algorithm 1's edge loop: act on the padded observation, record kept frames.
-    `on_step` runs after every policy step (training is interleaved there, as in the reference)."""
-    rec = EpisodeRecorder(meta, env.action_dim, env.image_shape)
-    step = env.reset()
-    rec.add(step, version())
-    ret, start = 0.0, env.env_steps
-    while not step.is_last:
-        v = version()
-        step = env.step(act(step))
-        rec.add(step, v)
-        ret += step.reward
-        if on_step is not None:
-            on_step(step)
-    return Episode(rec.chunks(chunk_steps), ret, rec.steps - 1, env.env_steps - start)
+    def put(self, data: bytes, name: str) -> None:
+        t0 = time.perf_counter()
+        if len(data) > self.rules.max_bytes:
+            raise ValueError(f"chunk {name}: {len(data)} bytes > cloud.max_chunk_bytes {self.rules.max_bytes}")
+        chunk = decode(data, expect=EpisodeChunk)
+        reason = check_chunk(chunk, self.rules, EDGE_ID)
+        if reason:
+            raise ValueError(f"chunk {name} refused by the cloud's rules: {reason}")
+        if self.store.put(chunk, data) == "stored":
+            self.replay.add(chunk)
+        self.seconds += time.perf_counter() - t0
 
 
-def evaluate(cfg: Config, act_factory: Callable[[MaskedEnv], ActFn], episodes: int, seed: int,
-             on_episode: Callable[[Episode], None] | None = None, version: int = -1) -> list[float]:
-    """Returns of `episodes` eval episodes on a fresh eval env seeded `seed`: the same initial
-    states every call, so a policy's and a random policy's returns compare on equal episodes.
-    `act_factory(env)` gives a fresh actor (a fresh carry) per episode."""
-    returns = []
+def _rules(cfg: Config) -> Rules:
+    return Rules(RUN_ID, canonical_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes)
+
+
+def _actor(env: MaskedEnv, weights, sink, cfg: Config, seed: int) -> Actor:
+    meta = EpisodeMeta(RUN_ID, EDGE_ID, env.task, env.period, env.phase)
+    return Actor(env, weights, sink, meta, cfg.edge.chunk_steps, seed=seed)
+
+
+def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0) -> list[float]:
+    """Returns of `episodes` eval episodes (the policy's mode; nothing uploaded) on a fresh eval
+    env seeded `seed`: the same initial states every call, so a policy's and a random policy's
+    returns compare on equal episodes. `weights.current() -> (policy, version)`; each episode
+    starts with a fresh carry."""
+    stop = threading.Event()
     with MaskedEnv(cfg.env, seed=seed, eval=True) as env:
-        for _ in range(episodes):
-            meta = EpisodeMeta(RUN_ID, EDGE_ID, env.task, env.period, env.phase, eval=True)
-            ep = run_episode(env, act_factory(env), meta, cfg.edge.chunk_steps, lambda: version)
-            returns.append(ep.ret)
-            if on_episode is not None:
-                on_episode(ep)
-    return returns
+        actor = _actor(env, weights, None, cfg, actor_seed)
+        return [actor.run_episode(stop, eval=True).ret for _ in range(episodes)]
 
 
 def random_eval_returns(cfg: Config, episodes: int | None = None, seed: int | None = None) -> list[float]:
     """The uniform random policy's returns on the loop's eval episodes (same seeds)."""
-    rng = np.random.default_rng(cfg.train.seed + 12345)
-    return evaluate(cfg, lambda env: random_actor(env.action_dim, rng),
-                    cfg.train.eval_eps if episodes is None else episodes,
-                    cfg.train.eval_seed if seed is None else seed)
+    return evaluate(cfg, RandomPolicyOnly(), cfg.train.eval_eps if episodes is None else episodes,
+                    cfg.train.eval_seed if seed is None else seed, actor_seed=cfg.train.seed + 12345)
 
 
 # ----------------------------------------------------------------------------------- the run
@@ -197,16 +165,22 @@ class Trainer:
         self.store = ChunkStore(os.path.join(logdir, "store"))
         self.replay = Replay(self.store, cfg)          # rebuilt from disk on resume
         self.metrics = MetricsLogger(logdir)
-        self.rng = np.random.default_rng(t.seed)      # replay sampling and the random policy
+        self.rng = np.random.default_rng(t.seed)      # replay sampling
         torch.manual_seed(t.seed)                      # the acting policy's samples (global RNG)
-        # A restarted run must not replay the same env episodes: seed by episodes already stored.
+        # A restarted run must not replay the same env episodes (nor random actions): seed by
+        # the episodes already stored.
         train_episodes = self.replay.counters()["episodes"] + self.replay.counters()["dropped_episodes"]
-        env_seed = int(np.random.SeedSequence([t.seed, train_episodes]).generate_state(1)[0])
-        self.env = MaskedEnv(cfg.env, seed=env_seed)
+        env_seed, actor_seed = np.random.SeedSequence([t.seed, train_episodes]).generate_state(2)
+        self.env = MaskedEnv(cfg.env, seed=int(env_seed))
         if (self.env.max_steps + 1) < t.length:
             raise ValueError(f"train.length {t.length} exceeds an episode's {self.env.max_steps + 1} steps "
                              f"(env.time_limit {cfg.env.time_limit} / action_repeat {cfg.env.action_repeat})")
         self.learner = Learner(cfg, self.env.action_dim, t.device, t.seed)
+        # the edge's acting loop, on the learner's policy once prefill is over, into the replay
+        self.weights = LearnerWeights(self.learner)
+        self.sink = ReplaySink(self.store, self.replay, _rules(cfg))
+        self.actor = _actor(self.env, self.weights, self.sink, cfg, int(actor_seed))
+        self._stop = threading.Event()       # never set: an interrupt here is a KeyboardInterrupt
         self.policy_steps = self.replay.counters()["policy_steps_added"]
         self.env_step = self.policy_steps * cfg.env.action_repeat
         self.next_eval = t.prefill           # the first eval right after pretraining
@@ -218,12 +192,17 @@ class Trainer:
         self._window = _Window(env_step=self.env_step)
         self.timing = defaultdict(float)     # seconds in env, update, eval, ingest
         self.resumed_from: dict | None = None
-        loaded = load_checkpoint(os.path.join(logdir, CHECKPOINT), map_location=self.learner.device)
+        loaded = load_run(logdir, map_location=self.learner.device)
         if loaded is not None:
             self._restore(*loaded)
 
     # ------------------------------------------------------------------ persistence
     def _restore(self, state: dict, meta: dict) -> None:
+        """From the run layout (cloud/checkpoint.py), the cloud's or this loop's: what only this
+        loop keeps (pretrain_done, last_eval) has defaults."""
+        if int(meta["action_dim"]) != self.env.action_dim:
+            raise ValueError(f"{self.logdir}: its checkpoint's policy has action_dim {meta['action_dim']}, "
+                             f"{self.env.task} has {self.env.action_dim}")
         self.learner.load_state_dict(state["learner"])
         set_rng_state(state["rng"], self.rng)
         self.next_eval = max(int(meta["next_eval"]), self.cfg.train.prefill)
@@ -231,33 +210,20 @@ class Trainer:
         self.pretrain_done = int(meta.get("pretrain_done", self.cfg.train.pretrain))
         self.last_eval, self.last_eval_step = meta.get("last_eval"), meta.get("last_eval_step")
         self.resumed_from = meta
-        self._say(f"resumed at env_step {self.env_step} (checkpoint at {meta['env_step']}), "
+        self._say(f"resumed at env_step {self.env_step} (checkpoint at {meta['env_steps']}), "
                   f"updates {self.learner.updates}, {self.replay.counters()['episodes']} episodes in replay")
 
     def save(self) -> None:
         t = time.perf_counter()
-        meta = {"updates": self.learner.updates, "env_step": self.env_step, "next_eval": self.next_eval,
+        stored = int(self.replay.counters()["policy_steps_added"])   # not the running episode's steps
+        meta = {"action_dim": self.env.action_dim, "updates": self.learner.updates,
+                "policy_steps": stored, "env_steps": stored * self.cfg.env.action_repeat,
+                "next_eval": self.next_eval, "run_id": RUN_ID, "time": time.time(),
                 "pretrain_done": self.pretrain_done, "last_eval": self.last_eval,
-                "last_eval_step": self.last_eval_step, "time": time.time(),
-                "replay": self.replay.counters()}
-        save_checkpoint(os.path.join(self.logdir, CHECKPOINT),
-                        {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta)
+                "last_eval_step": self.last_eval_step, "replay": self.replay.counters()}
+        save_run(self.logdir, {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta)
         self.next_checkpoint = self.learner.updates + self.cfg.train.checkpoint_every
         self.timing["checkpoint"] += time.perf_counter() - t
-
-    # ------------------------------------------------------------------ data path
-    def ingest(self, episode: Episode) -> None:
-        """The cloud's path: encode -> decode/validate -> durable store -> replay."""
-        t = time.perf_counter()
-        for chunk in episode.chunks:
-            raw = encode(chunk)
-            received = decode(raw, expect=EpisodeChunk)
-            if self.store.put(received, raw) == "stored":
-                self.replay.add(received)
-        self.timing["ingest"] += time.perf_counter() - t
-
-    def _meta(self, eval: bool = False) -> EpisodeMeta:
-        return EpisodeMeta(RUN_ID, EDGE_ID, self.env.task, self.env.period, self.env.phase, eval)
 
     # ------------------------------------------------------------------ training
     def train_updates(self, count: int) -> None:
@@ -284,27 +250,30 @@ class Trainer:
             self.log_train()
 
     def prefill(self) -> None:
-        act = random_actor(self.env.action_dim, self.rng)
+        self.weights.acting = False                    # uniform random actions, version -1
         while self.env_step < self.cfg.train.prefill:
-            self._collect(act, lambda: -1)
+            self._collect()
 
-    def _collect(self, act: ActFn, version: Callable[[], int]) -> Episode:
-        start = time.perf_counter()
-        before = self.timing["update"] + self.timing["checkpoint"] + self.timing["eval"]
-        ep = run_episode(self.env, act, self._meta(), self.cfg.edge.chunk_steps, version,
-                         self._after_policy_step)
-        inner = self.timing["update"] + self.timing["checkpoint"] + self.timing["eval"] - before
-        self.timing["env"] += time.perf_counter() - start - inner
-        self.ingest(ep)
-        self._window.returns.append(ep.ret)
+    def _inner_s(self) -> float:
+        """Time spent inside an episode on something other than acting (training, eval, saving)."""
+        return self.timing["update"] + self.timing["checkpoint"] + self.timing["eval"]
+
+    def _collect(self):
+        """One training episode by the Actor, trained on inside (_after_policy_step), into the replay."""
+        start, before, ingest_before = time.perf_counter(), self._inner_s(), self.sink.seconds
+        result = self.actor.run_episode(self._stop, on_step=self._after_policy_step)
+        assert result is not None, "the single-process loop is never stopped mid-episode"
+        ingest = self.sink.seconds - ingest_before
+        self.timing["ingest"] += ingest
+        self.timing["env"] += time.perf_counter() - start - (self._inner_s() - before) - ingest
+        self._window.returns.append(result.ret)
         self.log_train()
-        return ep
+        return result
 
     def evaluate(self) -> list[float]:
         start = time.perf_counter()
-        returns = evaluate(self.cfg, lambda env: policy_actor(self.learner.policy, sample=False),
-                           self.cfg.train.eval_eps, self.cfg.train.eval_seed, on_episode=self.ingest,
-                           version=self.learner.updates)
+        returns = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps,
+                           self.cfg.train.eval_seed)
         self.timing["eval"] += time.perf_counter() - start
         self.last_eval, self.last_eval_step = float(np.mean(returns)), self.env_step
         every = self.cfg.train.eval_every
@@ -325,11 +294,11 @@ class Trainer:
         while not self.pretrained:
             self.pretrain_done += 1          # counted first, so a checkpoint inside includes it
             self.train_updates(1)
-        act = policy_actor(self.learner.policy, sample=True)
+        self.weights.acting = True                     # the learner's policy, sampled
         while self.env_step < t.steps:
             if self.env_step >= self.next_eval:
                 self.evaluate()
-            self._collect(act, lambda: self.learner.updates)
+            self._collect()
         if self.last_eval_step != self.env_step:
             self.evaluate()                                  # the value at the budget
         self.log_train(force=True)
@@ -401,9 +370,11 @@ def _fmt(value) -> str:
     return "   -  " if value is None else f"{value:6.1f}"
 
 
-def train(cfg: Config, logdir: str, echo: bool = True, overrides: list[str] = ()) -> dict:
-    """Run (or resume) a single-process training run in `logdir`; returns its summary."""
-    cfg, resumed = prepare_logdir(logdir, cfg, overrides)
+def train(cfg: Config, logdir: str, echo: bool = True, overrides: list[str] = (), command=None,
+          new_run: bool = False) -> dict:
+    """Run (or resume) a single-process training run in `logdir`; returns its summary. ConfigError
+    before anything is written when a resume would change what the run learns."""
+    cfg, resumed = prepare_logdir(logdir, cfg, overrides, command=command, new_run=new_run)
     trainer = Trainer(cfg, logdir, echo=echo)
     try:
         summary = trainer.run()
@@ -415,11 +386,18 @@ def train(cfg: Config, logdir: str, echo: bool = True, overrides: list[str] = ()
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    overrides = _flag_overrides(args)
-    cfg = load_config(args.preset, args.config, overrides)
+    cli.setup_logging(args.log_level)
+    values = {k: v for k, v in flag_values(args).items() if v is not None}
     try:
-        summary = train(cfg, args.logdir, echo=not args.quiet, overrides=overrides)
+        cfg = cli.config_from_args(args, values)
+        check_device(cfg.train.device)
+    except (ConfigError, OSError) as exc:
+        return cli.fail("selfdreamer-train", exc)
+    command = Command(args.preset, args.config or None, values, tuple(args.set))
+    try:
+        summary = train(cfg, args.logdir, echo=not args.quiet, command=command, new_run=args.new_run)
+    except ConfigError as exc:                   # a resume that would change what the run learns
+        return cli.fail("selfdreamer-train", exc)
     except KeyboardInterrupt:
         print("[selfdreamer-train] interrupted; the next start with this logdir resumes from the "
               "last checkpoint", file=sys.stderr)

@@ -3,12 +3,19 @@
     actor = Actor(env, weights, outbox, meta, chunk_steps, seed)
     result = actor.run_episode(stop)                 # a training episode, uploaded
     result = actor.run_episode(stop, eval=True)      # the policy's mode, not uploaded
+    result = actor.run_episode(stop, on_step=train)  # train(step) after every policy step
+
+`weights` is anything with `current() -> (policy, version)` (a WeightsReceiver on an edge; the
+learner's own policy in the single-process loop, deploy/single.py), `outbox` anything with
+`put(data, name)` and `wait_for_room(size, stop) -> bool` (the durable Outbox on an edge; a sink
+into the replay in the single-process loop), or None to upload nothing.
 
 Until the first weights arrive the actions are uniform random (policy version -1); after that the
 shared inference function `policy_step` acts on the padded observation. New weights are swapped in
 between two steps (WeightsReceiver.current never blocks); the carry is kept across a swap, and
-reset when the first weights replace the random policy mid-episode. Every step records the version
-that chose its action, and a chunk reports the oldest of them.
+reset when the first weights replace the random policy mid-episode. A new version of the same
+policy object (weights updated in place) counts as a swap too. Every step records the version that
+chose its action, and a chunk reports the oldest of them.
 
 With `step_hz` the loop keeps a real device's control rate (simulation is faster than real time).
 
@@ -22,6 +29,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -29,6 +37,7 @@ from selfdreamer.common.policy import policy_step
 from selfdreamer.protocol import encode
 
 from .accounting import BandwidthCounters, EpisodeBytes, episode_bytes
+from .env import Step
 from .episode import EpisodeMeta, EpisodeRecorder
 from .outbox import Outbox
 
@@ -77,8 +86,10 @@ class Actor:
         self.act_s += time.perf_counter() - t0
         return carry, np.clip(action[0], -1.0, 1.0)
 
-    def run_episode(self, stop: threading.Event, eval: bool = False) -> EpisodeResult | None:
-        """One episode; None if `stop` was set before it was complete (the partial one is dropped)."""
+    def run_episode(self, stop: threading.Event, eval: bool = False,
+                    on_step: Callable[[Step], None] | None = None) -> EpisodeResult | None:
+        """One episode; None if `stop` was set before it was complete (the partial one is dropped).
+        `on_step(step)` runs after every policy step (the single-process loop trains there)."""
         if not eval and self.outbox is not None and self._last_size:
             if not self.outbox.wait_for_room(self._last_size, stop):
                 return None
@@ -98,7 +109,7 @@ class Actor:
                 tick += self.step_period
                 stop.wait(max(0.0, tick - time.monotonic()))
             new_policy, new_version = self.weights.current()      # the swap point: between steps
-            if new_policy is not policy:
+            if new_policy is not policy or new_version != version:
                 if policy is None:                                # random -> first weights: fresh latent
                     carry, first = None, True
                 policy, version = new_policy, new_version
@@ -109,6 +120,8 @@ class Actor:
             self.env_s += time.perf_counter() - t0
             rec.add(step, version)
             ret += step.reward
+            if on_step is not None:
+                on_step(step)
         chunks = rec.chunks(self.chunk_steps)
         encoded = [encode(c) for c in chunks]
         nbytes = episode_bytes(chunks, encoded)

@@ -6,8 +6,9 @@
         step = env.step(policy(step.obs))  # actions in [-1, 1]^action_dim
 
 Step i holds the frame rendered after the i-th action (the reset frame at i = 0), the action that
-led to it and the reward summed over the action repeat (CONTRACTS.md). Only kept steps
-((i - phase) % P == 0) are rendered; the policy's observation at any step is the last kept frame.
+led to it and the reward summed over the action repeat (the EpisodeChunk fields of protocol/README.md).
+Only kept steps (protocol/masking.py) are rendered; the policy's observation at any step is the last
+kept frame.
 Rewards always come from the true environment, whatever is masked.
 """
 from __future__ import annotations
@@ -18,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from selfdreamer.common.config import EnvConfig
+from selfdreamer.protocol.masking import check_masking, is_kept
 
 from .background import composite, make_background
-from .masking import check_masking, is_kept
 from .render import FrameRenderer
 from .tasks import default_camera, load_task, resolve_task
 

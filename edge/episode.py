@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from selfdreamer.protocol import EpisodeChunk
+from selfdreamer.protocol.masking import check_masking, is_kept, kept_steps, next_kept
 
 from .env import Step
-from .masking import check_masking, is_kept, kept_indices, next_kept
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ class EpisodeRecorder:
         rewards = np.asarray(self._rewards, np.float32)
         discounts = np.asarray(self._discounts, np.float32)
         frames = np.stack(self._frames).astype(np.uint8)
-        kept_all = kept_indices(0, n, m.period, m.phase)
+        kept_all = kept_steps(0, n, m.period, m.phase)
         assert len(kept_all) == len(frames), (len(kept_all), len(frames))
         bounds = chunk_bounds(n, chunk_steps, m.period, m.phase)
         out = []

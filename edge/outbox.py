@@ -22,6 +22,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from selfdreamer.common.fsutil import atomic_write, fsync_dir
+
 log = logging.getLogger(__name__)
 
 _NAME = re.compile(r"^(\d{10})-([A-Za-z0-9._-]+)\.chunk$")
@@ -48,14 +50,6 @@ class Item:
     def read(self) -> bytes:
         with open(self.path, "rb") as fh:
             return fh.read()
-
-
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class Outbox:
@@ -117,19 +111,11 @@ class Outbox:
             self._next_seq += 1
             self._bytes += size               # reserve now, so concurrent puts cannot overshoot
         path = os.path.join(self.root, f"{seq:010d}-{name}.chunk")
-        tmp = path + ".tmp"
         try:
-            with open(tmp, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-            _fsync_dir(self.root)
+            atomic_write(path, data)          # its temporary file ends in .tmp: _scan deletes leftovers
         except BaseException:
             with self._cond:
                 self._bytes -= size
-            if os.path.exists(tmp):
-                os.unlink(tmp)
             raise
         item = Item(seq, name, path, size)
         with self._cond:
@@ -201,7 +187,7 @@ class Outbox:
         with open(dst + ".reason", "w") as fh:
             fh.write(reason + "\n")
         os.replace(item.path, dst)
-        _fsync_dir(self.quarantine_dir)
+        fsync_dir(self.quarantine_dir)
         with self._cond:
             if self._items.pop(item.seq, None) is not None:
                 self._bytes -= item.size

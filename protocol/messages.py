@@ -2,9 +2,9 @@
 
 Each message is a frozen dataclass. SPECS lists, per message type, its fields in wire order with a
 small type object that checks one value and returns it in canonical form (plain int/float/str,
-arrays of the exact dtype). Cross-field rules (the masking invariants of an EpisodeChunk, the
-tensor dtype of PolicyWeights) live in one `_check_<type>` function each. The codec never
-interprets field values itself: it packs what the spec says and calls `validate`.
+arrays of the exact dtype). Cross-field rules (the masking invariants of an EpisodeChunk, by the
+rule of masking.py; the tensor dtype of PolicyWeights) live in one `_check_<type>` function each.
+The codec never interprets field values itself: it packs what the spec says and calls `validate`.
 
 The caps below are part of the wire contract (protocol/README.md lists them): a decoder refuses
 anything larger before allocating for it.
@@ -17,6 +17,7 @@ import numpy as np
 
 from .errors import ProtocolError, short
 from .keys import check_id
+from .masking import is_kept, kept_steps
 
 MAX_INT = 2**63 - 1          # every integer field fits a signed 64-bit integer
 MAX_CHUNK_STEPS = 10_000     # steps T in one EpisodeChunk
@@ -387,13 +388,6 @@ KINDS = {EpisodeChunk: 1, PolicyWeights: 2, Ack: 3, EdgeStats: 4, CloudStats: 5,
 TYPES = {code: cls for cls, code in KINDS.items()}
 
 
-def kept_steps(first_step: int, steps: int, period: int, phase: int) -> np.ndarray:
-    """The absolute indices of the kept steps in [first_step, first_step + steps): the contract's
-    masking rule, step i kept iff (i - phase) % period == 0."""
-    start = first_step + (phase - first_step) % period
-    return np.arange(start, first_step + steps, period, dtype=np.int32)
-
-
 def _check_chunk(m: EpisodeChunk, dims):
     name = "EpisodeChunk"
     if m.chunk_index >= m.chunk_count:
@@ -404,7 +398,7 @@ def _check_chunk(m: EpisodeChunk, dims):
     if m.first_step + steps > m.episode_steps:
         raise ProtocolError(f"{name}.first_step", f"first_step {m.first_step} + T {steps} > "
                                                   f"episode_steps {m.episode_steps}")
-    if (m.first_step - m.phase) % m.period:
+    if not is_kept(m.first_step, m.period, m.phase):
         raise ProtocolError(f"{name}.first_step", f"step {m.first_step} is not kept (period "
                                                   f"{m.period}, phase {m.phase}): chunks start on a kept step")
     want = kept_steps(m.first_step, steps, m.period, m.phase)

@@ -12,8 +12,8 @@ from selfdreamer.common.config import load_config
 from selfdreamer.edge.accounting import BandwidthCounters, episode_bytes
 from selfdreamer.edge.env import MaskedEnv
 from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder, chunk_bounds
-from selfdreamer.edge.masking import is_kept
 from selfdreamer.protocol import EpisodeChunk, decode, encode
+from selfdreamer.protocol.masking import is_kept
 
 
 def record(task="cheetah_run", period=3, time_limit=40, versions=None, seed=0):

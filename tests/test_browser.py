@@ -1,5 +1,9 @@
 """The dashboard in a real browser (headless Chromium) during a short run: every chart holds data,
-the edge table lists the edges, and a screenshot is saved to runs/test-artifacts/."""
+the edge table lists the edges, a reload (a fresh browser) draws the whole history again, from the
+cloud's metrics.jsonl of an hour before the dashboard started on, the eval curve has its std band,
+and a screenshot is saved to runs/test-artifacts/."""
+import json
+import re
 import shutil
 import sys
 import time
@@ -16,10 +20,32 @@ CHARTS = {"uplink-rate", "uplink-total", "savings", "returns", "downlink", "poli
           "losses", "replay"}
 
 
+HISTORY_S = 3600          # the metrics file starts an hour before the dashboard
+EVALS = 10
+HISTORY = {}              # start: UNIX time of the first record of the fixture's file
+
+
+def write_history(path, t_end):
+    """The cloud's metrics.jsonl of the hour before: a stats record every 12 s, EVALS evaluations."""
+    n = HISTORY_S // 12
+    with open(path, "w") as fh:
+        for i in range(n):
+            t = t_end - HISTORY_S + 12 * i
+            fh.write(json.dumps({"time": t, "kind": "stats", "env_step": 50 * i, "updates": 5 * i,
+                                 "updates_per_s": 0.4, "policy_version": i // 20, "replay_steps": 25 * i,
+                                 "train_return": 5.0 + i / 10, "loss/model_loss": 1.0 / (1 + i / 50)}) + "\n")
+            if i % (n // EVALS) == n // EVALS - 1:
+                fh.write(json.dumps({"time": t + 1, "kind": "eval", "eval_env_step": 50 * i, "env_step": 50 * i,
+                                     "eval_return": 8.0 + i / 8, "eval_return_std": 3.0, "eval_episodes": 4}) + "\n")
+    return t_end - HISTORY_S
+
+
 @pytest.fixture
-def live_dashboard():
+def live_dashboard(tmp_path):
     """A router publishing CloudStats, two edges publishing EdgeStats (tests/fake_stack.py), and the
-    real dashboard following them over Zenoh on 127.0.0.1."""
+    real dashboard following them over Zenoh on 127.0.0.1, given the cloud's logdir with an hour of
+    history (--max-points high enough that nothing is thinned during the test)."""
+    HISTORY["start"] = write_history(tmp_path / "metrics.jsonl", time.time() - 60)
     zport = free_port()
     procs = [Proc([sys.executable, FAKE, "cloud", "--listen", f"tcp/127.0.0.1:{zport}", "--run", "b"])]
     try:
@@ -27,7 +53,7 @@ def live_dashboard():
             procs.append(Proc([sys.executable, FAKE, "edge", "--connect", f"tcp/127.0.0.1:{zport}", "--run", "b",
                                "--edge-id", f"edge-{i}"]))
         dash = Proc([sys.executable, "-m", "selfdreamer.deploy.dashboard", "--connect", f"tcp/127.0.0.1:{zport}",
-                     "--run", "b", "--http", "127.0.0.1:0"])
+                     "--run", "b", "--http", "127.0.0.1:0", "--logdir", str(tmp_path), "--max-points", "5000"])
         procs.append(dash)
         url = dash.wait_line("dashboard: serving http://", 30).split("serving ")[1].split()[0]
         # enough history that every chart has several points (returns come every 4th report)
@@ -57,6 +83,29 @@ def test_charts_hold_data_in_a_real_browser(live_dashboard):
     assert int(body_attr(dom, "data-updates")) >= 2           # it polled and redrew
     assert 'data-edge="edge-1"' in dom and 'data-edge="edge-2"' in dom
     assert "no edge has reported yet" not in dom
+
+
+def canvas_attr(dom: str, chart: str, name: str) -> str | None:
+    tag = next((t for t in re.findall(r"<canvas[^>]*>", dom) if f'data-chart="{chart}"' in t), "")
+    m = re.search(rf'\b{name}="([^"]*)"', tag)
+    return m.group(1) if m else None
+
+
+def test_a_reload_draws_the_whole_history_and_the_eval_band(live_dashboard):
+    url = live_dashboard + "?poll=500"
+    held = len(get_json(live_dashboard + "api/state")["cloud"]["series"]["updates_per_s"])
+    first = dump_dom(url)
+    points = chart_points(first)["updates"]
+    # everything the dashboard held when the page loaded, not only what the page polled itself
+    assert held > HISTORY_S // 12 and points >= held, (points, held)
+    start = int(body_attr(first, "data-xmin"))
+    assert abs(start - HISTORY["start"]) < 2, (start, HISTORY["start"])
+    assert int(canvas_attr(first, "returns", "data-bands")) >= EVALS     # the eval curve's std band
+    assert 'eval (mean ± std)' in first
+    time.sleep(2)
+    again = dump_dom(url)                                     # a reload: a fresh page, the same curve and more
+    assert chart_points(again)["updates"] >= points and int(body_attr(again, "data-xmin")) == start
+    assert int(canvas_attr(again, "returns", "data-bands")) >= int(canvas_attr(first, "returns", "data-bands"))
 
 
 def test_screenshot_of_the_live_dashboard(live_dashboard):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from selfdreamer.cloud.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from selfdreamer.cloud.checkpoint import (RUN_META, load_checkpoint, load_run, rng_state, save_checkpoint, save_run,
+                                          set_rng_state)
 from selfdreamer.common.metrics import MetricsLogger, read_metrics
 
 
@@ -105,3 +106,17 @@ def test_metrics_logger_writes_json_lines_and_tensorboard(tmp_path):
             log.write({"bad": object()})
         log.write({"env_step": 30})
     assert [r["env_step"] for r in read_metrics(tmp_path / "metrics.jsonl")] == [10, 20, 30]
+
+
+def test_the_run_layout_is_checked_on_save_and_on_load(tmp_path):
+    meta = {k: 1 for k in RUN_META}
+    assert load_run(tmp_path) is None
+    with pytest.raises(ValueError, match=r"needs state\['rng'\], meta\['time'\]"):
+        save_run(tmp_path, {"learner": {}}, {k: v for k, v in meta.items() if k != "time"})
+    assert not (tmp_path / "checkpoint.pt").exists()
+    save_run(tmp_path, {"learner": {"w": torch.ones(1)}, "rng": rng_state()}, meta)
+    state, loaded = load_run(tmp_path)
+    assert loaded == meta and torch.equal(state["learner"]["w"], torch.ones(1))
+    # the cloud also needs its limiter and publisher: a single-process loop's checkpoint lacks them
+    with pytest.raises(ValueError, match=r"lacks state\['limiter'\], state\['publisher'\]"):
+        load_run(tmp_path, require=("limiter", "publisher"))

@@ -9,7 +9,7 @@ import urllib.request
 import pytest
 
 from launch_util import FAKE, Proc, free_port, get_json
-from selfdreamer.deploy.dashboard.server import serve
+from selfdreamer.deploy.dashboard.server import load_history, metrics_file, serve
 from selfdreamer.deploy.dashboard.state import RunState, Series
 from selfdreamer.deploy.progress import format_progress, human, human_bytes
 from selfdreamer.deploy.report import write_report
@@ -125,7 +125,12 @@ def test_http_serves_state_page_and_static_files_only():
         page = urllib.request.urlopen(base + "/").read().decode()
         assert 'data-chart="uplink-rate"' in page and "/static/app.js" in page and "https://" not in page
         js = urllib.request.urlopen(base + "/static/charts.js").read().decode()
-        assert "class Chart" in js
+        assert "class Chart" in js and "new uPlot(" in js
+        assert "/static/vendor/uPlot.iife.min.js" in page and "/static/vendor/uPlot.min.css" in page
+        with urllib.request.urlopen(base + "/static/vendor/uPlot.iife.min.js") as resp:   # vendored, no CDN
+            assert "javascript" in resp.headers["Content-Type"] and b"uPlot" in resp.read(200)
+        hist = get_json(base + "/api/history")
+        assert hist["edges"]["e1"]["series"]["raw_bytes"] and "counters" not in hist["edges"]["e1"]
         for bad in ("/static/../server.py", "/static/%2e%2e/server.py", "/nothing"):
             with pytest.raises(urllib.error.HTTPError) as err:
                 urllib.request.urlopen(base + bad)
@@ -135,7 +140,9 @@ def test_http_serves_state_page_and_static_files_only():
 
 
 def test_dashboard_follows_a_run_over_zenoh(tmp_path):
-    """Real processes: a router publishing CloudStats, two edges publishing EdgeStats, the dashboard."""
+    """Real processes: a router publishing CloudStats, two edges publishing EdgeStats, the dashboard
+    (with --logdir: the cloud's metrics.jsonl from before it started comes first)."""
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in metrics_records(time.time() - 30)))
     zport = free_port()
     procs = [Proc([sys.executable, FAKE, "cloud", "--listen", f"tcp/127.0.0.1:{zport}", "--run", "z"])]
     try:
@@ -143,10 +150,11 @@ def test_dashboard_follows_a_run_over_zenoh(tmp_path):
             procs.append(Proc([sys.executable, FAKE, "edge", "--connect", f"tcp/127.0.0.1:{zport}", "--run", "z",
                                "--edge-id", f"edge-{i}"]))
         dash = Proc([sys.executable, "-m", "selfdreamer.deploy.dashboard", "--connect", f"tcp/127.0.0.1:{zport}",
-                     "--run", "z", "--http", "127.0.0.1:0"])
+                     "--run", "z", "--http", "127.0.0.1:0", "--logdir", str(tmp_path)])
         procs.append(dash)
         line = dash.wait_line("dashboard: serving http://", 30)
         url = line.split("serving ")[1].split()[0]
+        dash.wait_line(f"dashboard: history from {tmp_path / 'metrics.jsonl'}: 55 records", 10)
 
         def ready():
             st = get_json(url + "api/state")
@@ -159,6 +167,9 @@ def test_dashboard_follows_a_run_over_zenoh(tmp_path):
             savings = e["series"]["savings"][-1][1]
             assert 36 <= savings <= 44, savings             # fake_stack: P=2, compression 18..22
         assert st["summary"]["policy_version"] >= 0
+        ups = st["cloud"]["series"]["updates_per_s"]                 # the file's 50 records, then live ones
+        assert len(ups) > 50 and ups[0][0] < -100 and ups[-1][0] > 0 and st["sources"][0]["records"] == 55
+        assert st["cloud"]["eval_curve"][0][:3] == [900.0, 27.0, 1.5]
         procs[1].close()                                    # edge-1 disappears: liveliness says so
         dash.wait_for(lambda: get_json(url + "api/state")["edges"]["edge-1"]["alive"] is False, 20,
                       "edge-1 marked gone")
@@ -168,6 +179,85 @@ def test_dashboard_follows_a_run_over_zenoh(tmp_path):
     finally:
         for p in procs:
             p.close()
+
+
+class Wall:
+    def __init__(self, t):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def metrics_records(t_end, n=50):
+    """What cloud/server.py writes to metrics.jsonl: stats records every 2 s up to t_end, evals."""
+    out = []
+    for i in range(n):
+        t = t_end - 2 * (n - 1 - i)
+        out.append({"time": t, "kind": "stats", "env_step": 100 * i, "updates": 10 * i, "updates_per_s": 5.0,
+                    "policy_version": i // 5, "bytes_received": 1000.0 * i, "edges": 2,
+                    "train_return": float(i) if i % 2 else None, "train_return_policy_version": i // 5,
+                    "loss/model_loss": 1.0 / (1 + i)})
+        if i % 10 == 9:
+            out.append({"time": t + 0.5, "kind": "eval", "env_step": 100 * i + 50, "eval_env_step": 100 * i,
+                        "eval_return": 3.0 * i, "eval_return_std": 1.5, "eval_episodes": 4, "eval_returns": [1.0]})
+    return out
+
+
+def test_history_from_the_cloud_metrics_file_then_live_messages():
+    clock, wall = Clock(), Wall(10_000.0)
+    s = RunState("r", clock=clock, wall=wall)
+    used = s.load_metrics(metrics_records(t_end=9_990.0) + [{"time": 1.0, "kind": "summary"}, {"bad": 1}], "m.jsonl")
+    assert used == 55
+    h = s.history()
+    assert h["wall0"] == 10_000.0 and h["sources"] == [{"path": "m.jsonl", "records": 55, "first": 9_892.0,
+                                                         "last": 9_990.5}]
+    ups = h["cloud"]["series"]["updates_per_s"]
+    assert len(ups) == 50 and ups[0][0] == -108.0 and ups[-1][0] == -10.0     # before the dashboard: x < 0
+    assert h["cloud"]["series"]["loss/model_loss"][0] == [-108.0, 1.0]
+    assert len(h["cloud"]["series"]["bytes_in_per_s"]) == 49                   # derived as for CloudStats
+    assert h["cloud"]["train_curve"][:2] == [[100.0, 1.0], [300.0, 3.0]]
+    assert [r[:3] for r in h["cloud"]["eval_curve"]] == [[900.0, 27.0, 1.5], [1900.0, 57.0, 1.5],
+                                                         [2900.0, 87.0, 1.5], [3900.0, 117.0, 1.5],
+                                                         [4900.0, 147.0, 1.5]]
+    # the first live report repeats the file's last record (written, then published): not drawn twice
+    s.on_cloud(CloudStats(run_id="r", time=9_990.01, counters={"updates": 490.0, "updates_per_s": 5.0,
+                                                               "env_step": 4900.0}, losses={}, edges=[]))
+    assert len(s.history()["cloud"]["series"]["updates_per_s"]) == 50
+    clock.t += 2
+    s.on_cloud(CloudStats(run_id="r", time=9_992.0, counters={"updates": 500.0, "updates_per_s": 6.0,
+                                                              "env_step": 5000.0, "train_return": 50.0},
+                          losses={"model_loss": 0.01}, edges=["e1"]))
+    snap = s.snapshot()
+    assert snap["cloud"]["series"]["updates_per_s"][-1] == [2.0, 6.0]
+    assert snap["cloud"]["train_curve"][-1] == [5000.0, 50.0]
+    assert snap["summary"]["eval_return"] == 147.0 and snap["summary"]["eval_return_std"] == 1.5
+    assert snap["summary"]["updates"] == 500.0 and snap["cloud"]["alive"]
+    json.dumps(snap)
+
+
+def test_eval_curve_from_the_edges_rows_has_the_std_and_the_cloud_records_win():
+    s = RunState("r", clock=Clock())
+    s.on_edge(edge("e1", 1.0, 1, 1, 1, returns=[(500, 10.0, 1, 1), (500, 20.0, 1, 1), (400, 99.0, 1, 0)]))
+    s.on_edge(edge("e2", 1.0, 1, 1, 1, returns=[(500, 30.0, 1, 1), (900, 7.0, 2, 1)]))
+    curve = s.history()["cloud"]["eval_curve"]
+    assert curve[0][:2] == [500.0, 20.0] and abs(curve[0][2] - 8.16497) < 1e-4 and curve[0][3] == 3.0
+    assert curve[1] == [900.0, 7.0, 0.0, 1.0]
+    s.load_metrics([{"time": 1.0, "kind": "eval", "eval_env_step": 900, "eval_return": 8.0,
+                     "eval_return_std": 0.5, "eval_episodes": 2}])
+    assert s.history()["cloud"]["eval_curve"][1] == [900.0, 8.0, 0.5, 2.0]
+
+
+def test_dashboard_logdir_finds_the_cloud_metrics(tmp_path):
+    assert metrics_file(str(tmp_path)) is None
+    assert "no metrics.jsonl" in load_history(RunState("r"), str(tmp_path))
+    (tmp_path / "cloud").mkdir()
+    path = tmp_path / "cloud" / "metrics.jsonl"        # a launcher's logdir holds the cloud's in cloud/
+    path.write_text("".join(json.dumps(r) + "\n" for r in metrics_records(time.time() - 60)) + '{"torn')
+    assert metrics_file(str(tmp_path)) == path
+    s = RunState("r")
+    assert load_history(s, str(tmp_path)) == f"history from {path}: 55 records"
+    assert len(s.snapshot()["cloud"]["series"]["updates"]) == 50
 
 
 def test_progress_line():
@@ -216,7 +306,10 @@ def test_static_files_are_package_data():
     call = next(n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup")
     data = ast.literal_eval(next(k.value for k in call.keywords if k.arg == "package_data"))
     globs = data["selfdreamer.deploy"]
-    for f in STATIC.iterdir():
+    files = [f for f in STATIC.rglob("*") if f.is_file()]
+    for f in files:
         rel = f.relative_to(root / "deploy").as_posix()
         assert any(Path(rel).match(g) for g in globs), (rel, globs)
-    assert {"index.html", "app.js", "charts.js", "style.css"} <= {f.name for f in STATIC.iterdir()}
+    assert {"index.html", "app.js", "charts.js", "style.css", "uPlot.iife.min.js", "uPlot.min.css",
+            "uPlot.LICENSE"} <= {f.name for f in files}
+    assert "MIT License" in (STATIC / "vendor" / "uPlot.LICENSE").read_text()

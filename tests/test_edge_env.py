@@ -12,7 +12,6 @@ from selfdreamer.common.config import load_config
 from selfdreamer.edge.background import (ProceduralBackground, background_mask, composite,
                                          make_background, read_video)
 from selfdreamer.edge.env import MaskedEnv
-from selfdreamer.edge.masking import kept_indices, next_kept
 from selfdreamer.edge.tasks import default_camera, resolve_task
 
 
@@ -65,10 +64,8 @@ def test_only_kept_steps_are_rendered_and_obs_is_padded(period):
         assert np.all(steps[0].action == 0) and steps[0].reward == 0.0
 
 
-def test_masking_helpers():
-    assert list(kept_indices(0, 10, 3)) == [0, 3, 6, 9]
-    assert list(kept_indices(4, 5, 3)) == [6]
-    assert [next_kept(i, 3) for i in range(5)] == [0, 3, 3, 3, 6]
+def test_the_env_refuses_a_nonzero_mask_phase():
+    # the masking rule itself is tested in test_masking.py
     with pytest.raises(ValueError, match="mask_phase"):
         MaskedEnv(env_cfg(mask_period=2, mask_phase=1), seed=0)
 

@@ -1,6 +1,9 @@
-"""The layers of design.md, enforced: walk every module's imports and fail on a forbidden edge."""
+"""The layers of README.md's "Layout", enforced: walk every module's imports and fail on a forbidden
+edge (protocol <- common <- edge, cloud <- deploy, benchmarks; edge and cloud never import each
+other), and keep the rules that several layers share written once."""
 import ast
 import pathlib
+import re
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 LAYERS = ("protocol", "common", "edge", "cloud", "deploy", "benchmarks")
@@ -13,6 +16,8 @@ ALLOWED = {
     "benchmarks": set(LAYERS),
 }
 ZENOH_MODULE = ROOT / "protocol" / "transport.py"   # the one module that imports zenoh
+MASKING_MODULE = ROOT / "protocol" / "masking.py"   # the one module that writes the masking rule
+FSUTIL_MODULE = ROOT / "common" / "fsutil.py"       # the one module that fsyncs a directory
 
 
 def _imports(path: pathlib.Path, layer: str):
@@ -72,6 +77,28 @@ def test_edge_never_imports_training_machinery():
     bad = [f"{p.relative_to(ROOT)}:{line} {name}" for layer, p in _modules() if layer == "edge"
            for name, line in _imports(p, layer) if name.startswith("torch.optim")]
     assert not bad, bad
+
+
+def _sources():
+    for layer, path in _modules():
+        yield path, path.read_text()
+
+
+def test_the_masking_rule_is_written_once():
+    # `(i - phase) % period`, `x % P == 0` and the like: only protocol/masking.py may compute it;
+    # the edge env, the episode recorder, the wire checks and the replay call it.
+    rule = re.compile(r"%\s*(self\.|m\.|chunk\.|meta\.)?(period|mask_period)\b")
+    bad = [f"{p.relative_to(ROOT)}:{n}" for p, text in _sources() if p != MASKING_MODULE
+           for n, line in enumerate(text.splitlines(), 1)
+           if rule.search(line.split("#")[0]) and '"' not in line and "'" not in line]
+    assert not bad, f"the masking rule written outside protocol/masking.py: {bad}"
+    assert not (ROOT / "edge" / "masking.py").exists()
+
+
+def test_directories_are_fsynced_by_one_helper():
+    bad = [str(p.relative_to(ROOT)) for p, text in _sources()
+           if p != FSUTIL_MODULE and ("def _fsync_dir" in text or "O_DIRECTORY" in text)]
+    assert not bad, f"use selfdreamer.common.fsutil.fsync_dir / atomic_write instead: {bad}"
 
 
 def test_checker_catches_a_forbidden_import(tmp_path, monkeypatch):

@@ -95,3 +95,43 @@ def test_first_weights_are_used_from_the_next_step_and_recorded(env, tmp_path):
     assert res.policy_version == -1                       # the oldest version that acted
     assert [c.policy_version for c in chunks] == [-1, 4]  # the second chunk was all the policy's
     assert actor.act_s > 0
+
+
+class InPlace:
+    """One policy object whose version goes up between calls (the single-process loop's learner)."""
+
+    def __init__(self, policy):
+        self.policy, self.version = policy, 1
+
+    def current(self):
+        return self.policy, self.version
+
+
+class ListSink:
+    """The outbox interface the Actor needs: put and wait_for_room."""
+
+    def __init__(self):
+        self.items = []
+
+    def wait_for_room(self, size, stop=None, timeout=None):
+        return True
+
+    def put(self, data, name):
+        self.items.append((name, data))
+
+
+def test_on_step_runs_after_every_step_and_in_place_updates_count_as_new_versions(env):
+    cfg = load_config("debug")
+    weights, sink, seen = InPlace(Policy(cfg.model, env.action_dim)), ListSink(), []
+
+    def on_step(step):                     # "training": the same object gets a new version
+        seen.append(step.index)
+        weights.version += 1
+    actor = Actor(env, weights, sink, meta(env), chunk_steps=6, seed=0)
+    res = actor.run_episode(threading.Event(), on_step=on_step)
+    assert seen == list(range(1, 11))
+    chunks = [decode(data, expect=EpisodeChunk) for _, data in sink.items]
+    assert [name for name, _ in sink.items] == [f"{res.episode_id}-{c.chunk_index}" for c in chunks]
+    # step i's action was chosen by version i; a chunk reports the oldest version in it
+    assert [(c.first_step, c.policy_version) for c in chunks] == [(0, 1), (6, 6)]
+    assert res.policy_version == 1

@@ -10,7 +10,7 @@ import zstandard
 from selfdreamer.protocol import (Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult,
                                   PolicyWeights, ProtocolError, decode, encode, keys)
 from selfdreamer.protocol import codec, messages
-from selfdreamer.protocol.messages import kept_steps
+from selfdreamer.protocol.masking import kept_steps
 
 RNG = np.random.default_rng(0)
 

@@ -15,7 +15,7 @@ from hypothesis.extra import numpy as hnp
 from selfdreamer.protocol import (Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult,
                                   PolicyWeights, ProtocolError, decode, encode)
 from selfdreamer.protocol import codec, signing
-from selfdreamer.protocol.messages import kept_steps
+from selfdreamer.protocol.masking import kept_steps
 
 # CI budget; SELFDREAMER_FUZZ=50 multiplies it for a deep run on a quiet machine
 SCALE = int(os.environ.get("SELFDREAMER_FUZZ", "1"))

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 
 from selfdreamer.protocol import EpisodeChunk, encode
-from selfdreamer.protocol.messages import kept_steps
+from selfdreamer.protocol.masking import kept_steps
 
 README = pathlib.Path(__file__).resolve().parents[1] / "protocol" / "README.md"
 ALLOWED_IMPORTS = {"msgpack", "zstandard", "numpy", "struct", "zlib", "sys"}

@@ -8,8 +8,8 @@ from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.edge.env import Step
 from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder
-from selfdreamer.edge.masking import is_kept
 from selfdreamer.protocol import EpisodeChunk, decode, encode
+from selfdreamer.protocol.masking import is_kept
 
 SIZE = 8
 

@@ -14,7 +14,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from selfdreamer.protocol import (Ack, EpisodeChunk, PolicyWeights, ProtocolError, Signer, Verifier, decode,
                                   encode)
 from selfdreamer.protocol import codec, signing
-from selfdreamer.protocol.messages import kept_steps
+from selfdreamer.protocol.masking import kept_steps
 
 RNG = np.random.default_rng(0)
 KEY = signing.generate_signing_key()

@@ -3,8 +3,9 @@ import os
 
 import numpy as np
 import pytest
+import yaml
 
-from selfdreamer.cloud.checkpoint import load_checkpoint
+from selfdreamer.cloud.checkpoint import RUN_META, RUN_STATE, load_checkpoint, save_checkpoint
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import load_config
@@ -36,7 +37,7 @@ def test_loop_follows_the_schedule_and_the_cloud_data_path(tmp_path):
     store = ChunkStore(os.path.join(logdir, "store"))
     train_chunks = list(store.iter_chunks(include_eval=False))
     assert len(train_chunks) == 6                                 # 6 episodes of one chunk each
-    assert store.counters()["eval_chunks"] == summary["replay"]["eval_skipped"] == 3
+    assert store.counters()["eval_chunks"] == 0                   # eval episodes are not uploaded (as on an edge)
     assert [c.policy_version for c in train_chunks[:2]] == [-1, -1]        # prefill: random
     assert train_chunks[-1].policy_version > 0
     assert all(c.period == 2 and len(c.kept_index) == 6 for c in train_chunks)
@@ -53,18 +54,26 @@ def test_loop_follows_the_schedule_and_the_cloud_data_path(tmp_path):
     assert os.path.exists(os.path.join(logdir, "config.yaml"))
     assert any("tfevents" in f for _, _, fs in os.walk(os.path.join(logdir, "tb")) for f in fs)
 
-    state, meta = load_checkpoint(os.path.join(logdir, "checkpoint.pt"))
-    assert meta["updates"] == summary["updates"] and meta["env_step"] == 120
+    state, meta = load_checkpoint(os.path.join(logdir, "checkpoint.pt"))      # the cloud's layout
+    assert meta["updates"] == summary["updates"] and meta["env_steps"] == 120 and meta["policy_steps"] == 60
+    assert set(RUN_META) <= set(meta) and set(RUN_STATE) <= set(state)
     assert state["learner"]["updates"] == summary["updates"]
 
 
 def test_resume_uses_the_saved_config_and_continues_counters(tmp_path, caplog):
     logdir = str(tmp_path / "run")
     first = single.train(tiny(80), logdir, echo=False)
-    # a different batch on the command line is ignored on resume; the budget may grow
+    # a different batch would change what the run learns: refused, nothing written; the budget may grow
     cfg2 = tiny(160, "train.batch=3")
-    second = single.train(cfg2, logdir, echo=False, overrides=["train.steps=160", "train.batch=3"])
-    assert second["resumed"] and "train.batch" in caplog.text
+    before = open(os.path.join(logdir, "config.yaml")).read()
+    with pytest.raises(single.ConfigError, match=r"train.batch 2 -> 3.*--new-run"):
+        single.train(cfg2, logdir, echo=False, overrides=["train.steps=160", "train.batch=3"])
+    assert open(os.path.join(logdir, "config.yaml")).read() == before
+    second = single.train(tiny(160), logdir, echo=False, overrides=["train.steps=160"])
+    assert second["resumed"]
+    history = yaml.safe_load(open(os.path.join(logdir, "config-history.yaml")))
+    assert [h["event"] for h in history] == ["new run", "resume"]
+    assert history[1]["changes"] == {"train.steps": [80, 160]} and history[1]["code_version"]
     assert second["env_step"] == 160
     assert second["updates"] == first["updates"] + (160 - 80) // 2 // 5   # no second pretrain
     assert single.load_config(file=os.path.join(logdir, "config.yaml")).train.batch == 2
@@ -141,3 +150,23 @@ def test_a_crash_during_pretraining_resumes_only_the_remaining_updates(tmp_path,
     assert load_checkpoint(os.path.join(logdir, "checkpoint.pt"))[1]["pretrain_done"] == 3
     summary = single.train(cfg, logdir, echo=False)
     assert summary["updates"] == 4 + (60 - 40) // 2 // 5
+
+
+def test_resume_reads_the_cloud_layout_and_refuses_the_old_single_loop_one(tmp_path):
+    logdir = str(tmp_path / "run")
+    first = single.train(tiny(80), logdir, echo=False)
+    path = os.path.join(logdir, "checkpoint.pt")
+    state, meta = load_checkpoint(path)
+    # what the cloud's server.py writes: its own entries, none of the single loop's
+    cloud_meta = {k: meta[k] for k in RUN_META} | {"policy_version": 3, "eval_request": 1, "edges_seen": ["e1"]}
+    save_checkpoint(path, {"learner": state["learner"], "rng": state["rng"], "limiter": {"waits": 0, "wait_s": 0.0},
+                           "publisher": {}}, cloud_meta)
+    second = single.train(tiny(120), logdir, echo=False, overrides=["train.steps=120"])
+    assert second["resumed"] and second["env_step"] == 120
+    assert second["updates"] == first["updates"] + (120 - 80) // 2 // 5     # no second pretrain
+
+    # the layout selfdreamer-train wrote before it shared the cloud's: refused, saying what to do
+    save_checkpoint(path, {"learner": state["learner"], "rng": state["rng"]},
+                    {"updates": 5, "env_step": 80, "next_eval": 120, "pretrain_done": 2})
+    with pytest.raises(ValueError, match=r"lacks meta\['action_dim'\].*Move it away"):
+        single.train(tiny(160), logdir, echo=False, overrides=["train.steps=160"])

@@ -124,7 +124,8 @@ def test_fake_liveliness():
 
 
 # ---------------------------------------------------------------------------------------------
-# real zenoh, in one process (small messages only; see zenoh-python.md pitfall 8)
+# real zenoh, in one process (small messages only: zenoh's receive threads are per process, and
+# several sessions exchanging MB-sized messages in one process stall each other)
 
 @pytest.fixture
 def pair():

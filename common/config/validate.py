@@ -91,6 +91,7 @@ def validate(cfg: Config) -> None:
     from selfdreamer.protocol.keys import check_id
     from selfdreamer.protocol.messages import WEIGHT_DTYPES
     from selfdreamer.protocol.errors import ProtocolError
+    from selfdreamer.protocol.masking import check_masking
 
     for key in _GE1:
         _number(key, get(cfg, key), 1, math.inf)
@@ -128,11 +129,10 @@ def validate(cfg: Config) -> None:
     _choice("cloud.weights_dtype", cfg.cloud.weights_dtype, WEIGHT_DTYPES)
     if not DEVICE_RE.fullmatch(cfg.train.device):
         raise ConfigError(f"train.device: {cfg.train.device!r} is not a device (allowed: cpu, cuda, cuda:N)")
-    if cfg.env.mask_phase != 0:
-        # Algorithm 1 keeps step 1 (the reset frame), which every chunk's padding starts from; the
-        # wire format carries the phase so that other producers can declare theirs.
-        raise ConfigError(f"env.mask_phase: only 0 (Algorithm 1: the reset frame is kept) is supported, "
-                          f"got {cfg.env.mask_phase} (allowed: 0)")
+    try:
+        check_masking(cfg.env.mask_period, cfg.env.mask_phase)     # the one masking rule
+    except ValueError as exc:
+        raise ConfigError(f"{exc} (allowed: 0)") from None
     if cfg.model.encoder.image_size != cfg.env.image_size:
         raise ConfigError(f"model.encoder.image_size: {cfg.model.encoder.image_size} differs from env.image_size "
                           f"{cfg.env.image_size} (allowed: equal; the encoder reads the env's frames)")

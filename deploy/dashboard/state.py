@@ -4,20 +4,28 @@
     state.on_edge(edge_stats)          # an EdgeStats message (counters are cumulative)
     state.on_cloud(cloud_stats)        # a CloudStats message
     state.on_alive("edge-1", True)
+    state.load_metrics(read_metrics("runs/local/cloud/metrics.jsonl"))   # the cloud's past, before any message
     state.snapshot()                   # JSON-ready dict served at /api/state
+    state.history()                    # its curves only, served at /api/history
 
 The x axis of every time series is the dashboard's own clock (seconds since its first message), so
 edges whose clocks disagree still line up; rates use the sender's `time` field, which measures the
 interval between two of its own reports. Series are bounded: past `max_points` every other older
-point is dropped, so a long run keeps its whole shape at half the resolution. Thread-safe: the
-transport's threads feed it while the HTTP threads read it. The launcher's progress line and the
-end-of-run report read the same numbers.
+point is dropped, so a long run keeps its whole shape at half the resolution. `wall0` is the UNIX
+time of x = 0: the cloud's metrics.jsonl records (from before this dashboard started: negative x)
+are placed by their own `time`, and the page labels the axis with clock times. The history is what
+this process holds: the metrics file it was given plus every message since it started, so a page
+reload shows the whole curve. Eval points are the cloud's eval records (mean and std of the
+returns) where the file has them, else the mean and std of the edges' eval rows at each env step.
+Thread-safe: the transport's threads feed it while the HTTP threads read it. The launcher's
+progress line and the end-of-run report read the same numbers.
 """
 from __future__ import annotations
 
 import math
 import threading
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 
 # EdgeStats counters drawn as cumulative series (and as rates). Missing ones are skipped.
@@ -76,14 +84,18 @@ class CloudTrack:
     edges: list = field(default_factory=list)
     series: dict = field(default_factory=dict)
     train_curve: dict = field(default_factory=dict)  # (env_step, return) -> [env_step, return]
+    eval_curve: dict = field(default_factory=dict)   # eval env_step -> [env_step, mean, std, episodes]
 
 
 class RunState:
-    def __init__(self, run: str, max_points: int = 600, clock=time.monotonic):
+    def __init__(self, run: str, max_points: int = 600, clock=time.monotonic, wall=time.time):
         self.run = run
         self.max_points = max_points
-        self.clock = clock
+        self.clock, self.wall = clock, wall
         self.t0: float | None = None
+        self.wall0: float | None = None      # UNIX time at t0
+        self.sources: list[dict] = []        # history read from files: {"path", "records", "first", "last"}
+        self._seeded_until: float | None = None    # UNIX time of the last record read from a file
         self.edges: dict[str, EdgeTrack] = {}
         self.cloud = CloudTrack()
         self.alive: dict[str, bool] = {}
@@ -96,7 +108,7 @@ class RunState:
     def _now(self) -> float:
         now = self.clock()
         if self.t0 is None:
-            self.t0 = now
+            self.t0, self.wall0 = now, self.wall()
         return now - self.t0
 
     def _series(self, table: dict, name: str) -> Series:
@@ -136,9 +148,18 @@ class RunState:
         with self._lock:
             x = self._now()
             self.messages += 1
+            # a report the metrics file already held (the cloud writes the record, then publishes it)
+            known = self._seeded_until is not None and msg.time <= self._seeded_until + 0.5
+            self._cloud_point(x, msg.time, {k: float(v) for k, v in msg.counters.items()},
+                              {k: float(v) for k, v in msg.losses.items()}, draw=not known)
             c = self.cloud
-            prev, dt = c.counters, _dt(c.last_sent, msg.time)
-            counters = {k: float(v) for k, v in msg.counters.items()}
+            c.edges, c.last_seen, c.alive = list(msg.edges), x, True
+            self.note = ""
+
+    def _cloud_point(self, x: float, sent: float, counters: dict, losses: dict, draw: bool = True) -> None:
+        c = self.cloud
+        prev, dt = c.counters, _dt(c.last_sent, sent)
+        if draw:
             for name, value in counters.items():
                 self._series(c.series, name).add(x, value)
                 rate = CLOUD_RATES.get(name)
@@ -148,11 +169,43 @@ class RunState:
             if step is not None and counters.get("train_return") is not None:
                 # the mean return of the episodes that arrived since the last report, at the total step
                 c.train_curve[(step, counters["train_return"])] = [step, _round(counters["train_return"])]
-            for name, value in msg.losses.items():
-                self._series(c.series, f"loss/{name}").add(x, float(value))
-            c.counters, c.losses, c.edges = counters, {k: float(v) for k, v in msg.losses.items()}, list(msg.edges)
-            c.last_sent, c.last_seen, c.alive = msg.time, x, True
-            self.note = ""
+            for name, value in losses.items():
+                self._series(c.series, f"loss/{name}").add(x, value)
+        c.counters, c.losses, c.last_sent = counters, losses, sent
+
+    def load_metrics(self, records, path: str = "") -> int:
+        """Seed the cloud's history from its metrics.jsonl records (cloud/server.py: kind "stats" is
+        what CloudStats carries, kind "eval" one evaluation). Call it before the feed starts: the
+        records go first, at x = their time - wall0. Returns the number of records used."""
+        used, first, last = 0, None, None
+        with self._lock:
+            self._now()
+            for rec in records:
+                t = rec.get("time") if isinstance(rec, dict) else None
+                if not _num(t):
+                    continue
+                if rec.get("kind") == "eval":
+                    step, mean = rec.get("eval_env_step", rec.get("env_step")), rec.get("eval_return")
+                    if not (_num(step) and _num(mean)):
+                        continue
+                    std, n = rec.get("eval_return_std"), rec.get("eval_episodes")
+                    self.cloud.eval_curve[float(step)] = [float(step), _round(float(mean)),
+                                                          _round(float(std)) if _num(std) else 0.0,
+                                                          float(n) if _num(n) else 0.0]
+                elif rec.get("kind") == "stats":
+                    counters = {k: float(v) for k, v in rec.items()
+                                if k not in ("time", "kind") and not k.startswith("loss/") and _num(v)}
+                    losses = {k[5:]: float(v) for k, v in rec.items() if k.startswith("loss/") and _num(v)}
+                    self._cloud_point(t - self.wall0, t, counters, losses)
+                    self._seeded_until = max(t, self._seeded_until or t)
+                else:
+                    continue
+                used += 1
+                first, last = (t if first is None else min(first, t)), (t if last is None else max(last, t))
+            if used:
+                self.sources.append({"path": str(path), "records": used, "first": first, "last": last})
+                self.note = ""
+        return used
 
     def on_alive(self, who: str, alive: bool) -> None:
         with self._lock:
@@ -181,12 +234,8 @@ class RunState:
         wire = sum(e.counters.get("wire_bytes", 0.0) for e in self.edges.values())
         down = sum(e.counters.get("weights_bytes", 0.0) for e in self.edges.values())
         steps = sum(e.counters.get("env_steps", e.counters.get("steps", 0.0)) for e in self.edges.values())
-        train, evals = [], []
-        for e in self.edges.values():
-            for row in e.returns.values():
-                (evals if row[3] else train).append(row)
-        train.sort()
-        evals.sort()
+        train = sorted(row for e in self.edges.values() for row in e.returns.values() if not row[3])
+        evals = self._eval_curve()
         version = c.get("policy_version")
         lags = [version - e.counters["policy_version"] for e in self.edges.values()
                 if version is not None and "policy_version" in e.counters]
@@ -201,6 +250,7 @@ class RunState:
             "train_return": (max(self.cloud.train_curve.values())[1] if self.cloud.train_curve
                              else train[-1][1] if train else None),
             "eval_return": evals[-1][1] if evals else None,
+            "eval_return_std": evals[-1][2] if evals else None,
             "edges_alive": sum(1 for e in self.edges.values() if e.alive),
             "edges_known": len(self.edges), "cloud_alive": self.cloud.alive,
         }
@@ -209,22 +259,49 @@ class RunState:
         s = self.cloud.series.get(name)
         return s.last() if s else None
 
+    def _eval_curve(self) -> list:
+        """[[env_step, mean, std, episodes], ...]: the cloud's eval records where known, else the
+        edges' eval rows at that step (every edge reports the step the cloud asked at)."""
+        rows = defaultdict(list)
+        for e in self.edges.values():
+            for step, ret, _version, is_eval in e.returns.values():
+                if is_eval:
+                    rows[step].append(ret)
+        curve = {}
+        for step, rets in rows.items():
+            mean = sum(rets) / len(rets)
+            std = math.sqrt(sum((r - mean) ** 2 for r in rets) / len(rets))      # as np.std, the cloud's
+            curve[step] = [step, _round(mean), _round(std), float(len(rets))]
+        curve.update(self.cloud.eval_curve)
+        return sorted(curve.values())
+
+    def _history(self) -> dict:
+        now = (self.clock() - self.t0) if self.t0 is not None else 0.0
+        return {
+            "run": self.run, "now": round(now, 2), "wall0": self.wall0, "sources": list(self.sources),
+            "cloud": {"train_curve": sorted(self.cloud.train_curve.values()), "eval_curve": self._eval_curve(),
+                      "series": {k: s.points for k, s in self.cloud.series.items()}},
+            "edges": {eid: {"series": {k: s.points for k, s in e.series.items()},
+                            "returns": sorted(e.returns.values())}
+                      for eid, e in sorted(self.edges.items())},
+        }
+
+    def history(self) -> dict:
+        """The curves alone (what /api/history serves): x in seconds since wall0, as in snapshot()."""
+        with self._lock:
+            return self._history()
+
     def snapshot(self) -> dict:
         with self._lock:
-            now = (self.clock() - self.t0) if self.t0 is not None else 0.0
-            return {
-                "run": self.run, "now": round(now, 2), "messages": self.messages,
-                "connected": self.connected, "note": self.note, "summary": self._summary(),
-                "alive": dict(self.alive),
-                "cloud": {"alive": self.cloud.alive, "last_seen": self.cloud.last_seen,
-                          "counters": self.cloud.counters, "losses": self.cloud.losses,
-                          "edges": self.cloud.edges, "train_curve": sorted(self.cloud.train_curve.values()),
-                          "series": {k: s.points for k, s in self.cloud.series.items()}},
-                "edges": {eid: {"alive": e.alive, "last_seen": e.last_seen, "counters": e.counters,
-                                "series": {k: s.points for k, s in e.series.items()},
-                                "returns": sorted(e.returns.values())}
-                          for eid, e in sorted(self.edges.items())},
-            }
+            out = self._history()
+            out.update({"messages": self.messages, "connected": self.connected, "note": self.note,
+                        "summary": self._summary(), "alive": dict(self.alive)})
+            out["cloud"].update({"alive": self.cloud.alive, "last_seen": self.cloud.last_seen,
+                                 "counters": self.cloud.counters, "losses": self.cloud.losses,
+                                 "edges": self.cloud.edges})
+            for eid, e in self.edges.items():
+                out["edges"][eid].update({"alive": e.alive, "last_seen": e.last_seen, "counters": e.counters})
+            return out
 
 
 def _dt(before: float | None, now: float) -> float | None:
@@ -232,6 +309,10 @@ def _dt(before: float | None, now: float) -> float | None:
         return None
     dt = now - before
     return dt if dt > 1e-6 else None
+
+
+def _num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _first(table: dict, names: tuple[str, ...]):

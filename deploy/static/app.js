@@ -1,6 +1,9 @@
-// Polls /api/state and draws it. Every chart canvas gets data-points (points drawn) and
-// data-series (series drawn), and <body> gets data-updates (successful polls) and data-edges,
-// so a headless browser test can check that the charts hold data.
+// Polls /api/state and draws it with charts.js (uPlot). /api/state holds the whole history the
+// dashboard has (the cloud's metrics.jsonl with --logdir, and every message since it started), so a
+// reload redraws the whole curve. Every chart's canvas gets data-points (points drawn), data-series
+// and data-bands (points of a shaded std band), and <body> gets data-updates (successful polls),
+// data-edges and data-xmin (the earliest time drawn, UNIX s), so a headless browser test can check
+// that the charts hold data.
 "use strict";
 
 const POLL_MS = Number(new URLSearchParams(location.search).get("poll") || 2000);
@@ -8,16 +11,17 @@ const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b
                  "#17becf", "#bcbd22", "#7f7f7f"];
 const RAW_DASH = [5, 4];
 
+// x: clock time (the dashboard's seconds + wall0), except returns: against env steps.
 const charts = {
-  uprate: new Chart(byId("c-uprate"), {logY: true, xFormat: fmtTime, yFormat: v => fmtBytes(v) + "/s"}),
-  uptotal: new Chart(byId("c-uptotal"), {logY: true, xFormat: fmtTime, yFormat: fmtBytes}),
-  savings: new Chart(byId("c-savings"), {xFormat: fmtTime, yFormat: v => fmtNum(v) + "×", yMin: 0}),
-  returns: new Chart(byId("c-returns"), {xFormat: fmtNum, yFormat: fmtNum}),
-  down: new Chart(byId("c-down"), {logY: true, xFormat: fmtTime, yFormat: fmtBytes}),
-  version: new Chart(byId("c-version"), {xFormat: fmtTime, yFormat: fmtNum}),
-  updates: new Chart(byId("c-updates"), {xFormat: fmtTime, yFormat: fmtNum, yMin: 0}),
-  losses: new Chart(byId("c-losses"), {xFormat: fmtTime, yFormat: fmtNum}),
-  replay: new Chart(byId("c-replay"), {xFormat: fmtTime, yFormat: fmtNum, yMin: 0}),
+  uprate: new Chart(byId("c-uprate"), {logY: true, yFormat: v => fmtBytes(v) + "/s"}),
+  uptotal: new Chart(byId("c-uptotal"), {logY: true, yFormat: fmtBytes}),
+  savings: new Chart(byId("c-savings"), {yFormat: v => fmtNum(v) + "×", yMin: 0}),
+  returns: new Chart(byId("c-returns"), {time: false, xFormat: fmtNum, yFormat: fmtNum}),
+  down: new Chart(byId("c-down"), {logY: true, yFormat: fmtBytes}),
+  version: new Chart(byId("c-version"), {yFormat: fmtNum}),
+  updates: new Chart(byId("c-updates"), {yFormat: fmtNum, yMin: 0}),
+  losses: new Chart(byId("c-losses"), {yFormat: fmtNum}),
+  replay: new Chart(byId("c-replay"), {yFormat: fmtNum, yMin: 0}),
 };
 
 function byId(id) { return document.getElementById(id); }
@@ -30,9 +34,13 @@ function edgeColours(edges) {
   return out;
 }
 
+// The state's x is seconds since the dashboard's wall0 (negative: from the cloud's metrics file).
+let WALL0 = 0;
+function wall(points) { return (points || []).map(([x, y]) => [WALL0 + x, y]); }
+
 function perEdge(state, colours, key, opts = {}) {
   return Object.entries(state.edges).map(([id, e]) => Object.assign({
-    name: `${id}${opts.suffix || ""}`, color: colours[id], points: e.series[key] || [],
+    name: `${id}${opts.suffix || ""}`, color: colours[id], points: wall(e.series[key]),
   }, opts.style || {}));
 }
 
@@ -48,7 +56,8 @@ function pickLosses(names) {
 
 function buildSeries(state) {
   const col = edgeColours(state.edges);
-  const cs = state.cloud.series;
+  WALL0 = state.wall0 || Date.now() / 1000 - state.now;
+  const cs = Object.fromEntries(Object.entries(state.cloud.series).map(([k, pts]) => [k, wall(pts)]));
   const s = {};
   s.uprate = [...perEdge(state, col, "raw_rate", {suffix: " raw", style: {dash: RAW_DASH, width: 1.4}}),
               ...perEdge(state, col, "wire_rate", {suffix: " wire"})];
@@ -65,20 +74,16 @@ function buildSeries(state) {
   if (curve.length) {
     s.returns.push({name: "train (cloud mean)", color: "#1f77b4", points: curve, mode: "both", radius: 2, width: 1.4});
   }
-  const evals = new Map();
-  for (const [id, e] of Object.entries(state.edges)) {
-    if (!curve.length) {
+  if (!curve.length) {
+    for (const [id, e] of Object.entries(state.edges)) {
       const train = e.returns.filter(r => !r[3]).map(r => [r[0], r[1]]);
       s.returns.push({name: `${id} train`, color: col[id], points: train, mode: "points", radius: 2.5});
     }
-    for (const r of e.returns.filter(r => r[3])) {      // eval rows carry the cloud's env step
-      const acc = evals.get(r[0]) || [];
-      acc.push(r[1]); evals.set(r[0], acc);
-    }
   }
-  const evalPts = [...evals.entries()].sort((a, b) => a[0] - b[0])
-    .map(([x, ys]) => [x, ys.reduce((a, b) => a + b, 0) / ys.length]);
-  s.returns.push({name: "eval (mean)", color: "#111", points: evalPts, mode: "both", width: 2.2, radius: 4});
+  // [env_step, mean, std, episodes]: the cloud's eval records, or the edges' eval rows (state.py)
+  const evalPts = (state.cloud.eval_curve || []).map(r => [r[0], r[1], r[2]]);
+  s.returns.push({name: "eval (mean ± std)", color: "#111111", points: evalPts, mode: "both", width: 2.2,
+                  radius: 3.5, band: true});
 
   s.version = [{name: "cloud", color: "#111", points: cs.policy_version || [], width: 3},
                ...perEdge(state, col, "policy_version")];
@@ -108,7 +113,7 @@ function updateTiles(state) {
   text("t-raw", m.raw_bytes ? fmtBytes(m.raw_bytes) : "–");
   text("t-down", m.weights_bytes ? fmtBytes(m.weights_bytes) : "–");
   text("t-ret", num(m.train_return));
-  text("t-eval", num(m.eval_return));
+  text("t-eval", m.eval_return_std ? `${num(m.eval_return)} ± ${fmtNum(m.eval_return_std)}` : num(m.eval_return));
   text("t-live", `${m.edges_alive}/${m.edges_known}`);
   text("t-cloud", m.cloud_alive ? "up" : "down");
   const conn = byId("conn");
@@ -140,17 +145,20 @@ function updateTable(state, colours) {
 
 function render(state) {
   const {series, colours} = buildSeries(state);
+  let xmin = Infinity;
   for (const [name, chart] of Object.entries(charts)) {
-    const drawn = chart.draw(series[name]);
-    chart.canvas.dataset.points = String(drawn);
-    chart.canvas.dataset.series = String(series[name].filter(s => s.points.length).length);
+    chart.draw(series[name]);
+    if (name !== "returns") for (const s of series[name]) if (s.points.length) xmin = Math.min(xmin, s.points[0][0]);
   }
+  document.body.dataset.xmin = Number.isFinite(xmin) ? xmin.toFixed(0) : "";
   updateTiles(state);
   updateTable(state, colours);
   document.body.dataset.edges = String(Object.keys(state.edges).length);
   document.body.dataset.updates = String(Number(document.body.dataset.updates) + 1);
+  const files = (state.sources || []).map(h => `${h.records} records of ${h.path} from ${fmtClock(h.first)}`);
   text("foot", `run ${state.run} · ${state.messages} messages · dashboard up ${fmtTime(state.now)} · ` +
-               `updated ${new Date().toLocaleTimeString()}`);
+               (files.length ? `history: ${files.join(", ")} · ` : "") +
+               `updated ${new Date().toLocaleTimeString()} · drag to zoom, double-click to reset`);
 }
 
 let last = null;

@@ -1,169 +1,210 @@
-// A small line/scatter chart on <canvas>: linear or log y axis, "nice" ticks, legend, dashes.
-// Hand-written so the dashboard needs nothing from a CDN (the network may be closed) and no
-// vendored library. Usage:
-//   const chart = new Chart(canvas, {logY: true, xFormat: fmtTime, yFormat: fmtBytes});
-//   chart.draw([{name: "edge-1 wire", color: "#1f77b4", points: [[x, y], ...], dash: [], mode: "line"}]);
+// Charts on uPlot (static/vendor/uPlot.iife.min.js, MIT, vendored: no CDN, the network may be
+// closed): a time or linear x axis, linear or log y, dashes, points, a shaded band (mean ± std),
+// a tooltip at the cursor, drag to zoom into x (double-click: back to everything; the zoom stays
+// while new data come in), click a legend entry to hide its series. Usage:
+//   const chart = new Chart(div, {time: true, logY: true, yFormat: fmtBytes});
+//   chart.draw([{name: "edge-1 wire", color: "#1f77b4", points: [[x, y], ...], dash: [5, 4],
+//                mode: "line" | "points" | "both", width: 1.8, radius: 2.5}]);
+// A series with band: true has points [[x, mean, std], ...]: the mean, and mean ± std shaded.
+// Time x values are UNIX seconds. draw() returns the number of points drawn; the chart's <canvas>
+// carries data-chart (from the container), data-points, data-series and data-bands (band points)
+// for headless browser tests.
 "use strict";
 
-const FONT = "12px system-ui, -apple-system, Segoe UI, Roboto, sans-serif";
+const FONT = "11px system-ui, -apple-system, Segoe UI, Roboto, sans-serif";
+const CHART_HEIGHT = 190;
 
-function niceStep(span, count) {
-  const raw = span / Math.max(1, count);
-  const mag = Math.pow(10, Math.floor(Math.log10(raw)));
-  const norm = raw / mag;
-  return (norm < 1.5 ? 1 : norm < 3 ? 2 : norm < 7 ? 5 : 10) * mag;
+function fmtClock(t) {
+  const d = new Date(t * 1000), p = n => String(n).padStart(2, "0");
+  return `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
 }
 
-function linearTicks(lo, hi, count) {
-  if (!(hi > lo)) { hi = lo + 1; }
-  const step = niceStep(hi - lo, count);
-  const ticks = [];
-  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) {
-    ticks.push(Math.abs(v) < step * 1e-9 ? 0 : v);
-  }
-  return ticks;
+// uPlot's time-axis templates with a 24-hour clock and year-month-day dates.
+function fmtDate24(tpl) {
+  return uPlot.fmtDate(tpl.replace(/\{M\}\/\{D\}\/\{YY\}/g, "{YYYY}-{MM}-{DD}").replace(/\{M\}\/\{D\}/g, "{MM}-{DD}")
+    .replace(/\{h\}\{aa\}/g, "{HH}:00").replace(/\{h\}/g, "{HH}").replace(/\{aa\}/g, ""));
 }
 
-function logTicks(lo, hi) {
-  const ticks = [];
-  const a = Math.floor(Math.log10(lo)), b = Math.ceil(Math.log10(hi));
-  const mults = b - a <= 2 ? [1, 2, 5] : [1];
-  const every = Math.max(1, Math.ceil((b - a) / 6));
-  for (let e = a; e <= b; e += every) {
-    for (const m of mults) {
-      const v = m * Math.pow(10, e);
-      if (v >= lo * 0.999 && v <= hi * 1.001) ticks.push(v);
-    }
+// The value of column `col` nearest to index i (columns of several series joined on one x have
+// holes where a series has no point at that x).
+function nearest(col, i, reach = 60) {
+  for (let k = 0; k <= reach; k++) {
+    if (i - k >= 0 && col[i - k] != null) return col[i - k];
+    if (i + k < col.length && col[i + k] != null) return col[i + k];
   }
-  return ticks;
+  return null;
+}
+
+function rgba(hex, alpha) {
+  const n = parseInt(hex.slice(1), 16);
+  return `rgba(${n >> 16 & 255},${n >> 8 & 255},${n & 255},${alpha})`;
 }
 
 class Chart {
-  constructor(canvas, opts = {}) {
-    this.canvas = canvas;
-    this.opts = Object.assign({logY: false, xFormat: String, yFormat: String, yMin: null,
+  constructor(el, opts = {}) {
+    this.el = el;
+    this.opts = Object.assign({time: true, logY: false, xFormat: null, yFormat: String, yMin: null,
                                empty: "waiting for data"}, opts);
+    this.plot = null;
+    this.signature = null;
+    this.hidden = {};           // series name -> hidden by a click on its legend entry
+    this.zoomed = false;
+    this.drawing = false;
+    this.msg = document.createElement("div");
+    this.msg.className = "chart-empty";
+    this.msg.textContent = this.opts.empty;
+    this.tip = document.createElement("div");
+    this.tip.className = "chart-tip";
   }
 
-  // Returns the number of points drawn (the page stores it in data-points for tests).
+  get canvas() { return this.plot ? this.plot.ctx.canvas : null; }
+
+  xFmt(v) { return this.opts.xFormat ? this.opts.xFormat(v) : this.opts.time ? fmtClock(v) : fmtNum(v); }
+
+  // Returns the number of points drawn (also stored in the canvas's data-points).
   draw(series) {
-    const c = this.canvas, o = this.opts;
-    const dpr = window.devicePixelRatio || 1;
-    const w = c.clientWidth || 400, h = c.clientHeight || 200;
-    if (c.width !== Math.round(w * dpr) || c.height !== Math.round(h * dpr)) {
-      c.width = Math.round(w * dpr); c.height = Math.round(h * dpr);
-    }
-    const g = c.getContext("2d");
-    g.setTransform(dpr, 0, 0, dpr, 0, 0);
-    g.clearRect(0, 0, w, h);
-    g.font = FONT;
-
+    const o = this.opts;
+    const okY = y => Number.isFinite(y) && (!o.logY || y > 0);
     const usable = series.map(s => Object.assign({}, s, {
-      points: s.points.filter(p => Number.isFinite(p[0]) && Number.isFinite(p[1]) && (!o.logY || p[1] > 0)),
+      points: s.points.filter(p => Number.isFinite(p[0]) && okY(p[1]) && (!s.band || Number.isFinite(p[2]))),
     })).filter(s => s.points.length > 0);
-    const total = usable.reduce((n, s) => n + s.points.length, 0);
-
-    const legendRows = this._legendLayout(g, usable, w);
-    const pad = {l: 62, r: 12, t: 8 + legendRows.height, b: 24};
-    const pw = w - pad.l - pad.r, ph = h - pad.t - pad.b;
-    if (total === 0 || pw < 20 || ph < 20) {
-      g.fillStyle = "#8a8f98"; g.textAlign = "center"; g.textBaseline = "middle";
-      g.fillText(o.empty, w / 2, h / 2);
-      return 0;
-    }
-
-    let xlo = Infinity, xhi = -Infinity, ylo = Infinity, yhi = -Infinity;
-    for (const s of usable) for (const [x, y] of s.points) {
-      if (x < xlo) xlo = x; if (x > xhi) xhi = x; if (y < ylo) ylo = y; if (y > yhi) yhi = y;
-    }
-    if (xhi === xlo) { xlo -= 1; xhi += 1; }
-    if (o.yMin !== null && !o.logY) ylo = Math.min(ylo, o.yMin);
-    let yticks;
-    if (o.logY) {
-      if (yhi / ylo < 10) { const mid = Math.sqrt(yhi * ylo); ylo = mid / 4; yhi = mid * 4; }
-      ylo = Math.pow(10, Math.floor(Math.log10(ylo) * 4) / 4);
-      yhi = Math.pow(10, Math.ceil(Math.log10(yhi) * 4) / 4);
-      yticks = logTicks(ylo, yhi);
-    } else {
-      if (yhi === ylo) { const d = Math.abs(yhi) * 0.1 || 1; ylo -= d; yhi += d; }
-      const m = (yhi - ylo) * 0.05; yhi += m; if (o.yMin === null || ylo - m >= o.yMin) ylo -= m;
-      yticks = linearTicks(ylo, yhi, Math.max(2, Math.floor(ph / 40)));
-      ylo = Math.min(ylo, yticks[0]); yhi = Math.max(yhi, yticks[yticks.length - 1]);
-    }
-    const X = x => pad.l + (x - xlo) / (xhi - xlo) * pw;
-    const Y = o.logY
-      ? y => pad.t + ph - (Math.log10(y) - Math.log10(ylo)) / (Math.log10(yhi) - Math.log10(ylo)) * ph
-      : y => pad.t + ph - (y - ylo) / (yhi - ylo) * ph;
-
-    // grid and axes
-    g.strokeStyle = "#e3e6ea"; g.lineWidth = 1; g.fillStyle = "#5b6170";
-    g.textAlign = "right"; g.textBaseline = "middle";
-    for (const t of yticks) {
-      const yy = Math.round(Y(t)) + 0.5;
-      g.beginPath(); g.moveTo(pad.l, yy); g.lineTo(pad.l + pw, yy); g.stroke();
-      g.fillText(o.yFormat(t), pad.l - 6, yy);
-    }
-    g.textAlign = "center"; g.textBaseline = "top";
-    for (const t of linearTicks(xlo, xhi, Math.max(2, Math.floor(pw / 90)))) {
-      const xx = Math.round(X(t)) + 0.5;
-      g.beginPath(); g.moveTo(xx, pad.t); g.lineTo(xx, pad.t + ph); g.stroke();
-      g.fillText(o.xFormat(t), xx, pad.t + ph + 5);
-    }
-    g.strokeStyle = "#9aa0a6";
-    g.strokeRect(pad.l + 0.5, pad.t + 0.5, pw, ph);
-
-    // data
-    g.save();
-    g.beginPath(); g.rect(pad.l, pad.t, pw, ph); g.clip();
+    let total = 0, bandPoints = 0;
+    const tables = [], specs = [];
     for (const s of usable) {
-      const mode = s.mode || "line";
-      g.strokeStyle = s.color; g.fillStyle = s.color; g.lineWidth = s.width || 1.8;
-      g.setLineDash(s.dash || []);
-      if (mode === "line" || mode === "both") {
-        g.beginPath();
-        s.points.forEach(([x, y], i) => (i ? g.lineTo(X(x), Y(y)) : g.moveTo(X(x), Y(y))));
-        g.stroke();
+      total += s.points.length;
+      const pts = [...new Map(s.points.map(p => [p[0], p])).values()].sort((a, b) => a[0] - b[0]);
+      const xs = pts.map(p => p[0]);
+      if (s.band) {
+        bandPoints += pts.length;
+        tables.push([xs, pts.map(p => p[1]), pts.map(p => p[1] + p[2]), pts.map(p => p[1] - p[2])]);
+      } else {
+        tables.push([xs, pts.map(p => p[1])]);
       }
-      g.setLineDash([]);
-      if (mode === "points" || mode === "both" || s.points.length === 1) {
-        const r = s.radius || 2.5;
-        for (const [x, y] of s.points) { g.beginPath(); g.arc(X(x), Y(y), r, 0, 2 * Math.PI); g.fill(); }
-      }
+      specs.push(s);
     }
-    g.restore();
-    this._legend(g, legendRows, pad.l);
+    const data = tables.length ? uPlot.join(tables) : [[], []];
+    const signature = JSON.stringify(specs.map(s => [s.name, s.color, s.mode, s.dash, s.band, s.width, s.radius]));
+    const width = Math.max(200, this.el.clientWidth || 400);
+    if (signature !== this.signature || !this.plot) {
+      this._create(specs, data, width);
+      this.signature = signature;
+    } else {
+      if (this.plot.width !== width) this.plot.setSize({width, height: CHART_HEIGHT});
+      this.drawing = true;
+      if (this.zoomed) {                  // keep the user's x window; y follows the new data in it
+        const {min, max} = this.plot.scales.x;
+        this.plot.setData(data, false);
+        this.plot.setScale("x", {min, max});
+      } else {
+        this.plot.setData(data);
+      }
+      this.drawing = false;
+    }
+    this.msg.style.display = total ? "none" : "";
+    this.el.classList.toggle("empty", !total);
+    const c = this.canvas;
+    c.dataset.chart = this.el.dataset.chart || "";
+    c.dataset.points = String(total);
+    c.dataset.series = String(specs.length);
+    c.dataset.bands = String(bandPoints);
     return total;
   }
 
-  _legendLayout(g, series, w) {
-    const rows = [[]];
-    let x = 0;
-    for (const s of series) {
-      const width = 22 + g.measureText(s.name).width + 14;
-      if (x + width > w - 70 && rows[rows.length - 1].length) { rows.push([]); x = 0; }
-      rows[rows.length - 1].push({s, x});
-      x += width;
-    }
-    return {rows, height: series.length ? rows.length * 16 : 0};
+  _series(s) {
+    const mode = s.mode || "line";
+    const out = {
+      label: s.name, stroke: s.color, width: mode === "points" ? 0 : (s.width || 1.8), dash: s.dash || undefined,
+      spanGaps: true, show: !this.hidden[s.name],
+      points: {size: 2 * (s.radius || 2.5) + 1, fill: s.color, stroke: s.color, width: 0},
+      value: (u, v) => v == null ? "–" : this.opts.yFormat(v),
+    };
+    if (mode !== "line") out.points.show = true;     // else uPlot's default: dots where they are sparse
+    if (mode === "points") out.paths = () => null;
+    return out;
   }
 
-  _legend(g, layout, left) {
-    g.textAlign = "left"; g.textBaseline = "middle";
-    layout.rows.forEach((row, i) => {
-      const y = 8 + i * 16;
-      for (const {s, x} of row) {
-        g.strokeStyle = s.color; g.fillStyle = s.color; g.lineWidth = 2;
-        if ((s.mode || "line") === "points") {
-          g.beginPath(); g.arc(left + x + 9, y, 3, 0, 2 * Math.PI); g.fill();
-        } else {
-          g.setLineDash(s.dash || []);
-          g.beginPath(); g.moveTo(left + x, y); g.lineTo(left + x + 18, y); g.stroke();
-          g.setLineDash([]);
-        }
-        g.fillStyle = "#2b2f36";
-        g.fillText(s.name, left + x + 22, y);
+  _create(specs, data, width) {
+    const o = this.opts;
+    if (this.plot) this.plot.destroy();
+    const series = [{label: o.time ? "time" : "x", value: (u, v) => v == null ? "–" : this.xFmt(v)}];
+    const bands = [];
+    this.colors = [null];
+    this.edgeOf = [false];                   // series index -> a band edge (not a series of its own)
+    for (const s of specs) {
+      series.push(this._series(s));
+      this.colors.push(s.color);
+      this.edgeOf.push(false);
+      if (s.band) {                          // the mean ± std edges: thin, no legend entry of their own
+        const edge = {label: s.name + " ± std", stroke: rgba(s.color, 0.35), width: 1, spanGaps: true,
+                      class: "band-edge", show: !this.hidden[s.name], points: {show: false},
+                      value: (u, v) => v == null ? "–" : o.yFormat(v)};
+        series.push(Object.assign({}, edge), Object.assign({}, edge));
+        this.colors.push(s.color, s.color);
+        this.edgeOf.push(true, true);
+        bands.push({series: [series.length - 2, series.length - 1], fill: rgba(s.color, 0.16)});
       }
-    });
+    }
+    if (!specs.length) series.push({label: "", stroke: "transparent"});
+    const axis = {stroke: "#5b6170", font: FONT, grid: {stroke: "#e3e6ea", width: 1},
+                  ticks: {stroke: "#c8cdd3", width: 1, size: 4}};
+    const yRange = (u, min, max) => {
+      if (min == null || max == null) return o.logY ? [1, 10] : [0, 1];
+      if (o.logY) return uPlot.rangeLog(min, max, 10, false);
+      if (o.yMin !== null) min = Math.min(min, o.yMin);
+      return uPlot.rangeNum(min, max, 0.1, true);
+    };
+    const chart = this;
+    const opts = {
+      width, height: CHART_HEIGHT, series, bands, fmtDate: fmtDate24,
+      scales: {x: {time: o.time}, y: {distr: o.logY ? 3 : 1, range: yRange}},
+      axes: [
+        Object.assign({}, axis, o.time ? {} : {values: (u, vals) => vals.map(v => v == null ? "" : this.xFmt(v))}),
+        Object.assign({}, axis, {size: 58, values: (u, vals) => vals.map(v => v == null ? "" : o.yFormat(v))}),
+      ],
+      legend: {live: false},
+      cursor: {drag: {x: true, y: false}, points: {size: 7}},
+      hooks: {
+        setScale: [(u, key) => {
+          if (key !== "x" || chart.drawing) return;
+          const xs = u.data[0];
+          chart.zoomed = xs.length > 1 && (u.scales.x.min > xs[0] || u.scales.x.max < xs[xs.length - 1]);
+        }],
+        setSeries: [(u, i) => {
+          if (i == null || !u.series[i] || chart.edgeOf[i]) return;
+          const show = u.series[i].show;
+          chart.hidden[u.series[i].label] = !show;
+          for (let k = i + 1; chart.edgeOf[k]; k++) u.setSeries(k, {show});     // a band with its mean
+        }],
+        setCursor: [u => chart._tooltip(u)],
+      },
+    };
+    this.plot = new uPlot(opts, data, this.el);
+    this.plot.over.appendChild(this.tip);
+    this.plot.over.appendChild(this.msg);
+    this.zoomed = false;
+  }
+
+  _tooltip(u) {
+    const i = u.cursor.idx;
+    if (i == null || !u.data[0].length) { this.tip.style.display = "none"; return; }
+    const rows = [`<b>${this.xFmt(u.data[0][i])}</b>`];
+    for (let s = 1; s < u.series.length; s++) {
+      const ser = u.series[s];
+      if (!ser.show || !ser.label || this.edgeOf[s]) continue;
+      const v = nearest(u.data[s], i);
+      if (v == null) continue;
+      let text = this.opts.yFormat(v);
+      if (this.edgeOf[s + 1]) {
+        const hi = nearest(u.data[s + 1], i);
+        if (hi != null) text += ` ± ${this.opts.yFormat(hi - v)}`;
+      }
+      rows.push(`<span style="color:${this.colors[s]}">■</span> ${ser.label}: ${text}`);
+    }
+    this.tip.innerHTML = rows.join("<br>");
+    this.tip.style.display = "block";
+    const w = u.over.clientWidth, left = u.cursor.left, top = u.cursor.top;
+    this.tip.style.left = (left > w / 2 ? left - this.tip.offsetWidth - 12 : left + 12) + "px";
+    this.tip.style.top = Math.max(0, top - 10) + "px";
   }
 }
 
