@@ -76,40 +76,42 @@ class Identity:
 
 # -- reading ---------------------------------------------------------------------------------------
 
-def _read(path: str) -> bytes:
+def read_bytes(path: str, what: str = "") -> bytes:
+    """The file's bytes; IdentityError naming it (and `what` it is for) if it cannot be read."""
     try:
         with open(path, "rb") as fh:
             return fh.read()
     except FileNotFoundError:
-        raise IdentityError(f"{path}: missing") from None
+        raise IdentityError(f"{path}: missing{what}") from None
     except IsADirectoryError:
         raise IdentityError(f"{path}: is a folder, expected a file") from None
     except OSError as exc:
         raise IdentityError(f"{path}: cannot read: {exc.strerror or exc}") from None
 
 
-def _cert(path: str) -> x509.Certificate:
-    data = _read(path)
+def read_cert(path: str) -> x509.Certificate:
+    data = read_bytes(path)
     try:
         return x509.load_pem_x509_certificate(data)
     except ValueError:
         raise IdentityError(f"{path}: not a PEM certificate") from None
 
 
-def _private_key(path: str):
-    data = _read(path)
+def read_private_key(path: str, warn_open: bool = True):
+    data = read_bytes(path)
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except TypeError:
         raise IdentityError(f"{path}: the key is encrypted; an unencrypted PEM key is needed") from None
     except (ValueError, UnsupportedAlgorithm):
         raise IdentityError(f"{path}: not a PEM private key") from None
-    _warn_if_open(path)
+    if warn_open:
+        _warn_if_open(path)
     return key
 
 
-def _public_key(path: str):
-    data = _read(path)
+def read_public_key(path: str):
+    data = read_bytes(path)
     try:
         return serialization.load_pem_public_key(data)
     except (ValueError, UnsupportedAlgorithm):
@@ -151,7 +153,7 @@ def _listed(folder: str, ca_path: str, ca: x509.Certificate, *, field: str, rese
     """CNs of folder/*.pem; each certificate signed by the CA and named <CN>.pem."""
     names = []
     for path in sorted(glob.glob(os.path.join(glob.escape(folder), "*.pem"))):
-        cert = _cert(path)
+        cert = read_cert(path)
         cn = common_name(cert)
         stem = os.path.basename(path)[:-len(".pem")]
         if cn != stem:
@@ -177,9 +179,9 @@ def load_identity(folder: str) -> Identity:
         raise IdentityError(f"identity folder {folder}: no such folder (make one with `selfdreamer-secure init`)"
                             if not os.path.exists(folder) else f"identity folder {folder}: not a folder")
     ca_path, cert_path, key_path = (os.path.join(folder, n) for n in (CA, CERT, KEY))
-    ca = _cert(ca_path)
-    cert = _cert(cert_path)
-    key = _private_key(key_path)
+    ca = read_cert(ca_path)
+    cert = read_cert(cert_path)
+    key = read_private_key(key_path)
 
     _check_signed(cert_path, cert, ca_path, ca)
     now = time.time()
@@ -203,7 +205,7 @@ def load_identity(folder: str) -> Identity:
         return Identity(**base)
 
     verify_path = os.path.join(folder, VERIFY)
-    verify = _public_key(verify_path)
+    verify = read_public_key(verify_path)
     if not isinstance(verify, ed25519.Ed25519PublicKey):
         raise IdentityError(f"{verify_path}: not an Ed25519 public key")
     if role == "edge":
@@ -214,7 +216,7 @@ def load_identity(folder: str) -> Identity:
         return Identity(**base, verify_key=verify_path)
 
     signing_path = os.path.join(folder, SIGNING)
-    signing = _private_key(signing_path)
+    signing = read_private_key(signing_path)
     if not isinstance(signing, ed25519.Ed25519PrivateKey):
         raise IdentityError(f"{signing_path}: not an Ed25519 private key")
     if _spki(signing.public_key()) != _spki(verify):

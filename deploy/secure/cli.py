@@ -31,7 +31,7 @@ def _days(text: str) -> int:
         return pki.check_days(int(text))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number of days, got {text!r}") from None
-    except pki.PkiError as exc:
+    except pki.IdentityError as exc:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("--days: ")) from None
 
 
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
         return {"init": _init, "add-edge": _add_edge, "show": _show}[args.command](args)
-    except pki.PkiError as exc:
+    except pki.IdentityError as exc:
         msg = str(exc)
     except OSError as exc:                          # anything the checks above did not name
         where = f"{exc.filename}: " if exc.filename else ""

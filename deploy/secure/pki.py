@@ -34,11 +34,13 @@ import secrets
 from dataclasses import dataclass, field
 
 from cryptography import x509
-from cryptography.exceptions import InvalidSignature, UnsupportedAlgorithm
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from selfdreamer.common.identity import (IdentityError, read_bytes, read_cert, read_private_key,  # noqa: F401
+                                        read_public_key)
 from selfdreamer.protocol.errors import ProtocolError
 from selfdreamer.protocol.keys import check_id
 
@@ -58,7 +60,7 @@ PRIVATE, PUBLIC, FOLDER = 0o600, 0o644, 0o700
 _DNS_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
 
 
-class PkiError(Exception):
+class PkiError(IdentityError):
     """Something the operator must fix; the message is one line naming the file or argument."""
 
 
@@ -174,44 +176,6 @@ def make_folder(path: str, *, exist_ok: bool) -> None:
             raise PkiError(f"{path} exists and is not a folder") from None
     except OSError as exc:
         raise PkiError(f"{path}: cannot create the folder: {exc.strerror}") from None
-
-
-def read_bytes(path: str, what: str = "") -> bytes:
-    try:
-        with open(path, "rb") as fh:
-            return fh.read()
-    except FileNotFoundError:
-        raise PkiError(f"{path}: missing{what}") from None
-    except IsADirectoryError:
-        raise PkiError(f"{path}: is a folder, expected a file") from None
-    except OSError as exc:
-        raise PkiError(f"{path}: cannot read: {exc.strerror}") from None
-
-
-def read_cert(path: str) -> x509.Certificate:
-    data = read_bytes(path)
-    try:
-        return x509.load_pem_x509_certificate(data)
-    except ValueError:
-        raise PkiError(f"{path}: not a PEM certificate") from None
-
-
-def read_private_key(path: str):
-    data = read_bytes(path)
-    try:
-        return serialization.load_pem_private_key(data, password=None)
-    except TypeError:
-        raise PkiError(f"{path}: the key is encrypted; an unencrypted PEM key is needed") from None
-    except (ValueError, UnsupportedAlgorithm):
-        raise PkiError(f"{path}: not a PEM private key") from None
-
-
-def read_public_key(path: str):
-    data = read_bytes(path)
-    try:
-        return serialization.load_pem_public_key(data)
-    except (ValueError, UnsupportedAlgorithm):
-        raise PkiError(f"{path}: not a PEM public key") from None
 
 
 # -- keys and certificates -------------------------------------------------------------------------
