@@ -18,26 +18,9 @@ import logging
 import math
 import time
 
+from selfdreamer.common.units import human, human_bytes
+
 log = logging.getLogger(__name__)
-
-
-def human(n: float | None) -> str:
-    if n is None:
-        return "-"
-    a = abs(n)
-    for div, unit in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
-        if a >= div:
-            return f"{n / div:.{0 if a >= 10 * div else 1}f}{unit}"
-    return f"{n:.0f}" if a >= 100 or float(n).is_integer() else f"{n:.1f}"
-
-
-def human_bytes(n: float | None) -> str:
-    if n is None:
-        return "-"
-    for div, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "kB")):      # SI, as the dashboard
-        if abs(n) >= div:
-            return f"{n / div:.{0 if abs(n) >= 10 * div else 1}f} {unit}"
-    return f"{n:.0f} B"
 
 
 def duration(seconds: float) -> str:
@@ -100,8 +83,10 @@ def progress_line(rec: dict, total_steps: float = 0, edge_counters: dict | None 
     if g("downlink_bytes_per_edge"):
         parts.append(f"down {human_bytes(g('downlink_bytes_per_edge'))}/edge")
     if total_steps and env is not None:
-        if env >= total_steps:
-            parts.append("train.steps reached")
+        if env >= total_steps:                   # the learner still does the updates it owes
+            owed, ups = g("limiter_lag"), g("updates_per_s")
+            parts.append(f"train.steps reached, {human(owed)} updates owed (ETA {duration(owed / ups)})"
+                         if owed and ups else "train.steps reached")
         elif rate:
             parts.append(f"ETA {duration((total_steps - env) / rate)}")
     return " | ".join(parts) if parts else "waiting for statistics"

@@ -68,7 +68,7 @@ services:
       - ${SD_PUBLISH_HOST:-127.0.0.1}:${SD_ZENOH_PORT:-7447}:${SD_ZENOH_PORT:-7447}
     healthcheck:                  # secure: the probe holds the cloud's identity inside its container
       test: ["CMD", "selfdreamer-launch", "probe", "tls/localhost:${SD_ZENOH_PORT:-7447}",
-             "--run", "${SD_RUN:-default}", "--alive", "cloud", "--timeout", "3",
+             "--run-id", "${SD_RUN:-default}", "--alive", "cloud", "--timeout", "3",
              "--secure", "/secure/cloud"]
       interval: 10s
       timeout: 8s
@@ -125,8 +125,10 @@ services:
       - tls/${SD_CLOUD_HOST:-cloud}:${SD_ZENOH_PORT:-7447}
       - --secure                  # secure: the read-only identity (statistics and presence only)
       - /secure/dashboard
-      - --run
+      - --run-id
       - ${SD_RUN:-default}
+      - --logdir                  # the cloud's metrics.jsonl: history from the run's start after a restart
+      - /logdir/cloud
       - --http
       - ${SD_BIND_HOST:-0.0.0.0}:${SD_DASHBOARD_PORT:-8080}
     ports:

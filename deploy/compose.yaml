@@ -71,7 +71,7 @@ services:
       - ${SD_PUBLISH_HOST:-127.0.0.1}:${SD_ZENOH_PORT:-7447}:${SD_ZENOH_PORT:-7447}   # edges connect here
     healthcheck:                  # healthy = the cloud's liveliness token is visible on its router
       test: ["CMD", "selfdreamer-launch", "probe", "tcp/127.0.0.1:${SD_ZENOH_PORT:-7447}",
-             "--run", "${SD_RUN:-default}", "--alive", "cloud", "--timeout", "3"]
+             "--run-id", "${SD_RUN:-default}", "--alive", "cloud", "--timeout", "3"]
       interval: 10s
       timeout: 8s
       retries: 3
@@ -125,8 +125,10 @@ services:
       - selfdreamer.deploy.dashboard
       - --connect
       - tcp/${SD_CLOUD_HOST:-cloud}:${SD_ZENOH_PORT:-7447}
-      - --run
+      - --run-id
       - ${SD_RUN:-default}
+      - --logdir                  # the cloud's metrics.jsonl: history from the run's start after a restart
+      - /logdir/cloud
       - --http
       - ${SD_BIND_HOST:-0.0.0.0}:${SD_DASHBOARD_PORT:-8080}
     ports:

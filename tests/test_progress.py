@@ -27,6 +27,8 @@ def test_missing_numbers_are_left_out():
     assert line == "env 1.0k/10k (10%) | upd 0 (0.0/s) waiting for prefill 5.0k | up 5.0 kB stored"
     assert "ETA" not in line and "return" not in line          # no rate, no episode yet
     assert progress_line({"env_step": 10_000, "env_steps_per_s": 10.0}, 10_000).endswith("train.steps reached")
+    assert progress_line({"env_step": 12_000, "updates": 800, "updates_per_s": 2.0, "limiter_lag": 300.0},
+                         10_000).endswith("train.steps reached, 300 updates owed (ETA 2m30s)")
     assert savings({"e": {"raw_bytes": 10.0}}) == (0.0, 0.0)      # an edge without wire bytes adds nothing
 
 
