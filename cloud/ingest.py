@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from selfdreamer.common.config.tasks import canonical_task  # noqa: F401  (re-exported)
+from selfdreamer.common.config.tasks import canonical_task, wire_task  # noqa: F401  (re-exported)
 from selfdreamer.protocol import Ack, EpisodeChunk, ProtocolError, decode, encode, keys
 from selfdreamer.protocol.netvalues import BUSY
 
@@ -37,9 +37,16 @@ log = logging.getLogger(__name__)
 class Rules:
     """What this run accepts beyond the protocol's own invariants."""
     run_id: str
-    task: str                      # canonical DMC name; "" accepts any
+    task: str                      # the task's wire form (wire_task: canonical DMC name, gym.ID, ...); "" accepts any
     image_size: int
     max_bytes: int
+    periods: tuple[int, ...] = ()  # cloud.accept_periods: the mask periods accepted; empty accepts any
+
+    @classmethod
+    def of(cls, cfg, run_id: str) -> "Rules":
+        """The rules of a run's config (the cloud's, or the single-process loop's)."""
+        return cls(run_id, wire_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes,
+                   tuple(cfg.cloud.accept_periods))
 
 
 @dataclass(frozen=True)
@@ -70,6 +77,9 @@ def check_chunk(chunk: EpisodeChunk, rules: Rules, key_edge: str) -> str:
         return f"EpisodeChunk.edge_id: {chunk.edge_id!r} sent on the ingest key of edge {key_edge!r}"
     if rules.task and canonical_task(chunk.task) != rules.task:
         return f"EpisodeChunk.task: {chunk.task!r}, this run trains {rules.task!r}"
+    if rules.periods and chunk.period not in rules.periods:
+        return (f"EpisodeChunk.period: P={chunk.period}, this cloud accepts only P in "
+                f"{', '.join(map(str, rules.periods))} (cloud.accept_periods)")
     want = (rules.image_size, rules.image_size, 3)
     if tuple(chunk.frames.shape[1:]) != want:
         return f"EpisodeChunk.frames: frame shape {tuple(chunk.frames.shape[1:])}, this run uses {want}"

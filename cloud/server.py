@@ -38,7 +38,7 @@ from selfdreamer.protocol import CloudStats, EdgeStats, ProtocolError, decode, e
 from .agent import Learner
 from .checkpoint import checkpoint_path, load_run, rng_state, save_run, set_rng_state
 from .evaluation import EvalTracker
-from .ingest import IngestService, Rules, canonical_task
+from .ingest import IngestService, Rules
 from .limiter import RateLimiter
 from .progress import CloudProgress
 from .publisher import WeightsPublisher
@@ -141,7 +141,7 @@ class CloudServer:
         self.store_root = os.path.join(logdir, "store")
         self.store = ChunkStore(self.store_root)
         self.batches = self._batch_source(cfg, workers)
-        rules = Rules(self.run_id, canonical_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes)
+        rules = Rules.of(cfg, self.run_id)
         self.pool = WorkerPool(workers, self.store_root, rules, queue_size=cfg.cloud.ingest_queue)
         self.limiter = RateLimiter(train_ratio(cfg), prefill=cfg.train.prefill // self.action_repeat,
                                    pretrain=cfg.train.pretrain)

@@ -54,7 +54,7 @@ services:
       - --run-id
       - ${SD_RUN:-default}
       - --set
-      - env.task=${SD_TASK:-cartpole_balance}
+      - env.task=${SD_TASK:-finger_spin}
       - --listen                  # secure: tls/ only
       - tls/${SD_BIND_HOST:-0.0.0.0}:${SD_ZENOH_PORT:-7447}
       - --secure                  # secure: certificate, access control, weights signing key
@@ -98,7 +98,7 @@ services:
       - --run-id
       - ${SD_RUN:-default}
       - --task
-      - ${SD_TASK:-cartpole_balance}
+      - ${SD_TASK:-finger_spin}
       - --mask-period
       - ${SD_MASK_PERIOD:-2}
       - --seed

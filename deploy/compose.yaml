@@ -58,7 +58,7 @@ services:
       - --run-id
       - ${SD_RUN:-default}
       - --set
-      - env.task=${SD_TASK:-cartpole_balance}   # the cloud refuses chunks of any other task
+      - env.task=${SD_TASK:-finger_spin}   # the cloud refuses chunks of any other task
       - --listen
       - tcp/${SD_BIND_HOST:-0.0.0.0}:${SD_ZENOH_PORT:-7447}
       - --workers
@@ -97,7 +97,7 @@ services:
       - --run-id
       - ${SD_RUN:-default}
       - --task
-      - ${SD_TASK:-cartpole_balance}
+      - ${SD_TASK:-finger_spin}
       - --mask-period
       - ${SD_MASK_PERIOD:-2}
       - --edge-id

@@ -39,7 +39,7 @@ import torch
 
 from selfdreamer.cloud.agent import Learner
 from selfdreamer.cloud.checkpoint import load_run, rng_state, save_run, set_rng_state
-from selfdreamer.cloud.ingest import Rules, canonical_task, check_chunk
+from selfdreamer.cloud.ingest import Rules, check_chunk
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import Config, config_to_dict, load_config, replace_path, save_config
@@ -128,7 +128,7 @@ class ReplaySink:
 
 
 def _rules(cfg: Config) -> Rules:
-    return Rules(RUN_ID, canonical_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes)
+    return Rules.of(cfg, RUN_ID)
 
 
 def _actor(env: MaskedEnv, weights, sink, cfg: Config, seed: int) -> Actor:

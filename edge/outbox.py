@@ -70,6 +70,7 @@ class Outbox:
         self._items: dict[int, Item] = {}
         self._bytes = 0
         self.quarantined = 0
+        self._told: set[str] = set()   # rejection reasons already logged
         self.waited_s = 0.0            # total time the actor spent blocked on a full outbox
         self._next_seq = self._scan()
 
@@ -193,7 +194,13 @@ class Outbox:
                 self._bytes -= item.size
             self.quarantined += 1
             self._cond.notify_all()
-        log.error("chunk %s rejected by the cloud (%s): quarantined in %s", item.name, reason, dst)
+        # the reason once (a cloud refusing this edge's task or period would refuse every chunk)
+        if reason not in self._told:
+            self._told.add(reason)
+            log.error("chunk %s rejected by the cloud (%s): quarantined in %s; later chunks rejected for "
+                      "this reason are quarantined there without a message", item.name, reason, dst)
+        else:
+            log.debug("chunk %s rejected by the cloud (%s): quarantined in %s", item.name, reason, dst)
         return dst
 
     def close(self) -> None:

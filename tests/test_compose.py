@@ -377,7 +377,7 @@ def test_no_config_file_and_the_same_model_on_both_sides(tmp_path):
     yaml_file = tmp_path / "sd.yaml"
     yaml_file.write_text("train:\n  seed: 7\n")
     p = load_project(COMPOSE, environ={"SD_LOGDIR": str(tmp_path), "SD_CONFIG": "/logdir/sd.yaml"})
-    assert edge_cli.build_config(edge_cli.parse_args(p.local_process("edge", 1)[0][1:])).env.task == "cartpole_balance"
+    assert edge_cli.build_config(edge_cli.parse_args(p.local_process("edge", 1)[0][1:])).env.task == "finger_spin"
     assert cloud_cli.build_config(cloud_cli.parse_args(p.local_process("cloud", 1)[0][1:])).train.seed == 7
 
 

@@ -62,6 +62,7 @@ class CloudConfig:
     eval_timeout_s: float = 600.0              # give up collecting one evaluation's returns after this
     checkpoint_every_s: float = 300.0          # also checkpoint on this clock (plus train.checkpoint_every)
     deadline_s: float = 0.0                    # stop after this long (0 = run until train.steps or a signal)
+    accept_periods: tuple[int, ...] = ()       # mask periods P whose chunks ingest accepts (empty = any)
 
 
 def session_kwargs(t: TransportConfig, identity=None) -> dict:

@@ -105,6 +105,8 @@ def validate(cfg: Config) -> None:
         _number(key, get(cfg, key), 0, 1, low_ok=False)
     _number("train.length", cfg.train.length, 2, math.inf)
     _number("env.mask_period", cfg.env.mask_period, 1, MAX_PERIOD)
+    for i, period in enumerate(cfg.cloud.accept_periods):
+        _number(f"cloud.accept_periods[{i}]", period, 1, MAX_PERIOD)
     _number("env.camera", cfg.env.camera, -1, math.inf)
     _number("transport.max_message_bytes", cfg.transport.max_message_bytes, 1 << 16, math.inf)
     _number("transport.tx_queue_data", cfg.transport.tx_queue_data, 1, 16)
