@@ -1,17 +1,22 @@
 """Uplink bandwidth: frame masking plus the protocol's codec against a per-frame PNG baseline.
 
     selfdreamer-bench bandwidth [--tasks ...] [--periods 1 2 3] [--steps 500] [--seed 0] [--json FILE]
+    selfdreamer-bench bandwidth --task gym:InvertedPendulum-v5 --periods 1 2 3
 
-For each task and period P, a seeded random policy runs one episode of `steps` policy steps
-(steps + 1 episode steps with the reset) through the real MaskedEnv, EpisodeRecorder and
-protocol.encode. Every P of a task replays the same action sequence, so the rows compare codecs
-and periods, not trajectories.
+For each task (DMC, gym:ID or module.path:factory) and period P, a seeded random policy runs
+`steps` policy steps through the edge's real env (edge/envs.py make_env), EpisodeRecorder and
+protocol.encode: one episode of steps + 1 steps with the reset on DMC, several on a gym task whose
+episodes terminate early (episodes are run until `steps` policy steps are done and the last one
+has ended). Every P of a task replays the same action sequence, so the rows compare codecs and
+periods, not trajectories.
 
 - raw: every frame of every step, as an unmasked edge would send it, plus float32 actions and rewards;
 - wire: len(encode(chunk)) summed over the episode's chunks, headers included;
 - png: cv2.imencode('.png', level 9) of each kept frame, plus the same raw actions and rewards.
 Codec times are per kept frame, measured on one pinned core with time.perf_counter around the
 encode (decode) call only, best of `--repeats` passes, so other load on the machine inflates them less.
+steps/s: policy steps per second of the env loop (reset, step, rendering the kept frames, recording;
+no policy), what an edge's env allows at that P; env ms/step is its inverse.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ import contextlib
 import json
 import math
 import os
+import sys
 import time
 import zlib
 
@@ -28,8 +34,9 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from selfdreamer.common.config import load_config                      # noqa: E402
+from selfdreamer.common.config.tasks import task_kind                  # noqa: E402
 from selfdreamer.edge.accounting import episode_bytes, step_bytes     # noqa: E402
-from selfdreamer.edge.env import MaskedEnv                            # noqa: E402
+from selfdreamer.edge.envs import make_env                            # noqa: E402
 from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder      # noqa: E402
 from selfdreamer.protocol import EpisodeChunk, decode, encode          # noqa: E402
 
@@ -56,19 +63,27 @@ def one_core():
         os.sched_setaffinity(0, before)
 
 
-def record_episode(cfg_env, seed: int, actions: np.ndarray, chunk_steps: int):
-    """Run the actions through a MaskedEnv; returns the chunks and the renders the env made."""
-    with MaskedEnv(cfg_env, seed) as env:
-        meta = EpisodeMeta(run_id="bench", edge_id="bench", task=env.task, period=env.period,
-                           phase=env.phase)
-        rec = EpisodeRecorder(meta, env.action_dim, env.image_shape)
-        step = env.reset()
-        rec.add(step, policy_version=-1)
-        for a in actions:
-            step = env.step(a)
+def record_episodes(cfg_env, seed: int, action_seed: list[int], steps: int, chunk_steps: int):
+    """Uniform random actions (drawn from `action_seed`, so every P gets the same ones) through the
+    env until `steps` policy steps are done and the episode in progress has ended. Returns the
+    chunks, the renders the env made, the episodes and the seconds of the env loop."""
+    rng = np.random.default_rng(np.random.SeedSequence(action_seed))
+    chunks, episodes, done = [], 0, 0
+    with make_env(cfg_env, seed) as env:
+        t0 = time.perf_counter()
+        while done < steps:
+            meta = EpisodeMeta(run_id="bench", edge_id="bench", task=env.task, period=env.period,
+                               phase=env.phase)
+            rec = EpisodeRecorder(meta, env.action_dim, env.image_shape)
+            step = env.reset()
             rec.add(step, policy_version=-1)
-        assert step.is_last, f"{env.task}: episode did not end after {len(actions)} steps"
-        return rec.chunks(chunk_steps), env.renders
+            while not step.is_last:
+                step = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
+                rec.add(step, policy_version=-1)
+                done += 1
+            chunks += rec.chunks(chunk_steps)
+            episodes += 1
+        return chunks, env.renders, episodes, time.perf_counter() - t0
 
 
 def time_codec(chunks, repeats: int):
@@ -111,22 +126,22 @@ def time_png(chunks, repeats: int):
     return size, best_enc, best_dec
 
 
-def bench_one(task: str, period: int, actions: np.ndarray, args) -> dict:
+def bench_one(task: str, period: int, action_seed: list[int], args) -> dict:
     cfg = load_config("paper", overrides=[f"env.task={task}", f"env.mask_period={period}",
                                           f"env.render={args.render}",
-                                          f"env.time_limit={len(actions) * args.action_repeat}",
+                                          f"env.time_limit={args.steps * args.action_repeat}",
                                           f"env.action_repeat={args.action_repeat}"])
-    t0 = time.perf_counter()
-    chunks, renders = record_episode(cfg.env, args.seed, actions, args.chunk_steps)
-    env_s = time.perf_counter() - t0
+    chunks, renders, episodes, env_s = record_episodes(cfg.env, args.seed, action_seed, args.steps,
+                                                       args.chunk_steps)
+    action_dim = chunks[0].actions.shape[1]
     with one_core():
         encoded, enc_s, dec_s = time_codec(chunks, args.repeats)
         png_frames_bytes, png_enc_s, png_dec_s = time_png(chunks, args.repeats)
     ep = episode_bytes(chunks, encoded)
     assert renders == ep.kept, (renders, ep.kept)
-    png_wire = png_frames_bytes + ep.steps * step_bytes(actions.shape[1])
+    png_wire = png_frames_bytes + ep.steps * step_bytes(action_dim)
     ratio, png_ratio = ep.raw / ep.wire, ep.raw / png_wire
-    return {"task": task, "period": period, "steps": ep.steps, "kept_frames": ep.kept,
+    return {"task": task, "period": period, "steps": ep.steps, "episodes": episodes, "kept_frames": ep.kept,
             "chunks": len(chunks), "raw_bytes": ep.raw, "masked_bytes": ep.masked,
             "wire_bytes": ep.wire, "ratio": ratio,
             "encode_ms_per_kept_frame": 1000 * enc_s / ep.kept,
@@ -134,7 +149,8 @@ def bench_one(task: str, period: int, actions: np.ndarray, args) -> dict:
             "png_wire_bytes": png_wire, "png_ratio": png_ratio,
             "png_encode_ms_per_kept_frame": 1000 * png_enc_s / ep.kept,
             "png_decode_ms_per_kept_frame": 1000 * png_dec_s / ep.kept,
-            "vs_png": ratio / png_ratio, "env_ms_per_step": 1000 * env_s / ep.steps}
+            "vs_png": ratio / png_ratio, "env_ms_per_step": 1000 * env_s / ep.steps,
+            "steps_per_s": ep.steps / env_s}
 
 
 def check_targets(records: list[dict]) -> list[tuple[str, bool | None, str]]:
@@ -155,28 +171,35 @@ def check_targets(records: list[dict]) -> list[tuple[str, bool | None, str]]:
     out.append((f"encode <= {TARGET_ENCODE_MS:g} ms per kept frame (one core)",
                 worst["encode_ms_per_kept_frame"] <= TARGET_ENCODE_MS,
                 f"worst {worst['encode_ms_per_kept_frame']:.3f} ({worst['task']} P={worst['period']})"))
-    low = min(records, key=lambda r: r["vs_png"])
-    out.append((f"ratio >= {TARGET_VS_PNG:g} x PNG ratio on every task and P", low["vs_png"] >= TARGET_VS_PNG,
-                f"lowest {low['vs_png']:.1f}x ({low['task']} P={low['period']})"))
+    # a DMC target: short, early-terminating gym episodes keep a reset frame every few steps
+    dmc = [r for r in records if task_kind(r["task"]) == "dmc"]
+    name = f"ratio >= {TARGET_VS_PNG:g} x PNG ratio on every DMC task and P"
+    if dmc:
+        low = min(dmc, key=lambda r: r["vs_png"])
+        out.append((name, low["vs_png"] >= TARGET_VS_PNG, f"lowest {low['vs_png']:.1f}x ({low['task']} P={low['period']})"))
+    else:
+        out.append((name, None, "no DMC task run"))
     return out
 
 
 def print_table(records: list[dict]) -> None:
     head = (f"{'task':<24}{'P':>2}{'kept':>5}{'raw B':>10}{'wire B':>9}{'ratio':>7}{'enc ms':>8}"
-            f"{'dec ms':>8}{'png B':>9}{'png ratio':>10}{'png enc':>8}{'png dec':>8}{'vs png':>7}")
+            f"{'dec ms':>8}{'png B':>9}{'png ratio':>10}{'png enc':>8}{'png dec':>8}{'vs png':>7}{'steps/s':>9}")
     print(head)
     print("-" * len(head))
     for r in records:
         print(f"{r['task']:<24}{r['period']:>2}{r['kept_frames']:>5}{r['raw_bytes']:>10}{r['wire_bytes']:>9}"
               f"{r['ratio']:>7.1f}{r['encode_ms_per_kept_frame']:>8.3f}{r['decode_ms_per_kept_frame']:>8.3f}"
               f"{r['png_wire_bytes']:>9}{r['png_ratio']:>10.2f}{r['png_encode_ms_per_kept_frame']:>8.3f}"
-              f"{r['png_decode_ms_per_kept_frame']:>8.3f}{r['vs_png']:>6.1f}x")
-    print("ratio = raw / wire; ms are per kept frame on one core; vs png = ratio / png ratio")
+              f"{r['png_decode_ms_per_kept_frame']:>8.3f}{r['vs_png']:>6.1f}x{r['steps_per_s']:>9.0f}")
+    print("ratio = raw / wire; ms are per kept frame on one core; vs png = ratio / png ratio; "
+          "steps/s = policy steps per second of the env loop (no policy)")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="selfdreamer-bench bandwidth", description=__doc__.split("\n")[0])
-    ap.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
+    ap.add_argument("--tasks", "--task", nargs="+", default=list(PAPER_TASKS),
+                    help="DMC tasks, gym:ID or module.path:factory (default: the paper's six)")
     ap.add_argument("--periods", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--steps", type=int, default=500, help="policy steps per episode (500 = the paper's)")
     ap.add_argument("--seed", type=int, default=0)
@@ -195,16 +218,18 @@ def main(argv: list[str] | None = None) -> int:
 
     records = []
     for task in args.tasks:
-        with MaskedEnv(load_config("paper", overrides=[f"env.task={task}"]).env, args.seed) as probe:
-            action_dim = probe.action_dim
         # one action sequence per task (seeded by the name, not the order), shared by every P
-        rng = np.random.default_rng(np.random.SeedSequence([args.seed, zlib.crc32(task.encode())]))
-        actions = rng.uniform(-1, 1, (args.steps, action_dim)).astype(np.float32)
+        action_seed = [args.seed, zlib.crc32(task.encode())]
         for period in args.periods:
-            records.append(bench_one(task, period, actions, args))
+            try:
+                records.append(bench_one(task, period, action_seed, args))
+            except ValueError as exc:          # ConfigError included: an unknown task, gymnasium missing
+                print(f"selfdreamer-bench bandwidth: {exc}", file=sys.stderr)
+                return 2
             r = records[-1]
             print(f"  {task} P={period}: ratio {r['ratio']:.1f} (png {r['png_ratio']:.2f}), "
-                  f"env {r['env_ms_per_step']:.1f} ms/step", flush=True)
+                  f"env {r['env_ms_per_step']:.1f} ms/step ({r['steps_per_s']:.0f} steps/s, "
+                  f"{r['episodes']} episode(s))", flush=True)
     print()
     print_table(records)
     print()

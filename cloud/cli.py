@@ -48,7 +48,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="embedded router endpoint (cloud.listen; default: tcp/127.0.0.1:7447)")
     ap.add_argument("--connect", nargs="+", metavar="ENDPOINT",
                     help="join these routers as a client instead of embedding one (cloud.connect)")
-    ap.add_argument("--task", help="the task the edges run (env.task; default: cheetah_run); other chunks are refused")
+    ap.add_argument("--task", help="the task the edges run (env.task; default: cheetah_run; gym:ID and "
+                    "module.path:factory by name alone: the cloud builds no env); other chunks are refused")
     ap.add_argument("--logdir", help="run folder (cloud.logdir; default: runs/default): store, checkpoint, "
                     "metrics.jsonl; an existing one is resumed with its saved config")
     ap.add_argument("--new-run", action="store_true", help="start over: move an existing --logdir aside "

@@ -80,6 +80,7 @@ METRICS_FIELDS = {
     "replay_bytes": "bytes held in the replay",
     "edges": "live edges (liveliness tokens)",
     "edges_seen": "edges that ever joined or sent a chunk (kept in the checkpoint)",
+    "edge_periods": "{edge id: mask period P} of the edges whose statistics arrived (edges may differ)",
     "env_steps_per_s": "window: env steps received per second",
     "updates_per_s": "window: updates per second",
     "update_s": "seconds spent in Learner.update since start",
@@ -369,6 +370,8 @@ class CloudServer:
             lags, self._lags = self._lags, []
             edges = sorted(self.edges)
             seen = max(1, len(self.edges_seen))
+            periods = {e: int(c["mask_period"]) for e, c in sorted(self.edge_stats.items())
+                       if np.isfinite(c.get("mask_period", np.nan))}
         rc = self.batches.counters()
         store = self.store.counters()
         ing = self.ingest.snapshot()
@@ -386,7 +389,7 @@ class CloudServer:
                "bytes_received": ing["bytes_received"], "bytes_stored": ing["bytes_stored"],
                "uplink_bytes_per_edge": store["bytes"] / seen,
                "replay_steps": rc["steps"], "replay_frames": rc["frames"], "replay_bytes": rc["bytes"],
-               "edges": len(edges), "edges_seen": seen,
+               "edges": len(edges), "edges_seen": seen, "edge_periods": periods,
                "env_steps_per_s": (steps - s_prev) * self.action_repeat / dt,
                "updates_per_s": (updates - u_prev) / dt,
                "update_s": self.update_s, "sampler_wait_s": self.sampler_wait_s,

@@ -45,12 +45,13 @@ from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import Config, config_to_dict, load_config, replace_path, save_config
 from selfdreamer.common.metrics import MetricsLogger
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
-from selfdreamer.edge.env import MaskedEnv
+from selfdreamer.edge.envs import make_env
 from selfdreamer.edge.episode import EpisodeMeta
 from selfdreamer.protocol import EpisodeChunk, decode
 
 from selfdreamer.common.config import ConfigError, check_device, cli  # noqa: E402
 from selfdreamer.common.config.resume import Command, open_run  # noqa: E402
+from selfdreamer.common.config.tasks import task_kind  # noqa: E402
 
 log = logging.getLogger("selfdreamer.train")
 
@@ -64,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("selfdreamer-train", __doc__.split("\n\n")[0])
     p.add_argument("--logdir", required=True, help="run folder; an existing one is resumed with its saved config")
     p.add_argument("--new-run", action="store_true", help="move an existing --logdir aside and start over")
-    p.add_argument("--task", default=None, help="DMC task, e.g. reacher_easy (env.task; default: cheetah_run)")
+    p.add_argument("--task", default=None, help="env.task: a DMC task, e.g. reacher_easy (default: cheetah_run), "
+                   "gym:ID (a Gymnasium env) or module.path:factory")
     p.add_argument("--mask-period", type=int, default=None, metavar="P",
                    help="keep every P-th frame (env.mask_period; default: 2)")
     p.add_argument("--steps", type=int, default=None, help="env-step budget (train.steps)")
@@ -131,7 +133,7 @@ def _rules(cfg: Config) -> Rules:
     return Rules.of(cfg, RUN_ID)
 
 
-def _actor(env: MaskedEnv, weights, sink, cfg: Config, seed: int) -> Actor:
+def _actor(env, weights, sink, cfg: Config, seed: int) -> Actor:
     meta = EpisodeMeta(RUN_ID, EDGE_ID, env.task, env.period, env.phase)
     return Actor(env, weights, sink, meta, cfg.edge.chunk_steps, seed=seed)
 
@@ -142,7 +144,7 @@ def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0
     returns compare on equal episodes. `weights.current() -> (policy, version)`; each episode
     starts with a fresh carry."""
     stop = threading.Event()
-    with MaskedEnv(cfg.env, seed=seed, eval=True) as env:
+    with make_env(cfg.env, seed=seed, eval=True) as env:
         actor = _actor(env, weights, None, cfg, actor_seed)
         return [actor.run_episode(stop, eval=True).ret for _ in range(episodes)]
 
@@ -171,7 +173,7 @@ class Trainer:
         # the episodes already stored.
         train_episodes = self.replay.counters()["episodes"] + self.replay.counters()["dropped_episodes"]
         env_seed, actor_seed = np.random.SeedSequence([t.seed, train_episodes]).generate_state(2)
-        self.env = MaskedEnv(cfg.env, seed=int(env_seed))
+        self.env = make_env(cfg.env, seed=int(env_seed))          # DMC or Gymnasium (edge/envs.py)
         if (self.env.max_steps + 1) < t.length:
             raise ValueError(f"train.length {t.length} exceeds an episode's {self.env.max_steps + 1} steps "
                              f"(env.time_limit {cfg.env.time_limit} / action_repeat {cfg.env.action_repeat})")
@@ -391,7 +393,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = cli.config_from_args(args, values)
         check_device(cfg.train.device)
-    except (ConfigError, OSError) as exc:
+        if task_kind(cfg.env.task) != "dmc":     # gym/factory tasks: refuse a bad env before the logdir
+            make_env(cfg.env, seed=cfg.train.seed).close()
+    except (ConfigError, ValueError, OSError) as exc:
         return cli.fail("selfdreamer-train", exc)
     command = Command(args.preset, args.config or None, values, tuple(args.set))
     try:

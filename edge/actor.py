@@ -4,6 +4,7 @@
     result = actor.run_episode(stop)                 # a training episode, uploaded
     result = actor.run_episode(stop, eval=True)      # the policy's mode, not uploaded
     result = actor.run_episode(stop, on_step=train)  # train(step) after every policy step
+    result = yield from actor.episode(stop)          # the same, yielding every Step (reset first)
 
 `weights` is anything with `current() -> (policy, version)` (a WeightsReceiver on an edge; the
 learner's own policy in the single-process loop, deploy/single.py), `outbox` anything with
@@ -90,6 +91,19 @@ class Actor:
                     on_step: Callable[[Step], None] | None = None) -> EpisodeResult | None:
         """One episode; None if `stop` was set before it was complete (the partial one is dropped).
         `on_step(step)` runs after every policy step (the single-process loop trains there)."""
+        steps = self.episode(stop, eval)
+        while True:
+            try:
+                step = next(steps)
+            except StopIteration as done:
+                return done.value
+            if on_step is not None and step.index > 0:
+                on_step(step)
+
+    def episode(self, stop: threading.Event, eval: bool = False):
+        """run_episode as a generator: yields every Step (the reset step first) right after it is
+        recorded, and returns (StopIteration.value, or what `yield from` gives) the EpisodeResult,
+        None if stopped. Closing it early drops the partial episode."""
         if not eval and self.outbox is not None and self._last_size:
             if not self.outbox.wait_for_room(self._last_size, stop):
                 return None
@@ -98,6 +112,7 @@ class Actor:
         rec = EpisodeRecorder(meta, self.env.action_dim, self.env.image_shape)
         step = self.env.reset()
         rec.add(step, -1)
+        yield step
         policy, version = self.weights.current()
         carry, first, ret = None, True, 0.0
         env_steps0 = self.env.env_steps
@@ -120,8 +135,7 @@ class Actor:
             self.env_s += time.perf_counter() - t0
             rec.add(step, version)
             ret += step.reward
-            if on_step is not None:
-                on_step(step)
+            yield step
         chunks = rec.chunks(self.chunk_steps)
         encoded = [encode(c) for c in chunks]
         nbytes = episode_bytes(chunks, encoded)

@@ -1,8 +1,9 @@
 """Edge and cloud as real processes over real Zenoh on 127.0.0.1 (debug preset, 20-step episodes).
 
-1. A cloud and two edges (P=2, P=3): every chunk arrives exactly once; the replay's padded
-   sequences equal the observations the edges' policies saw (re-simulated from the seeds and the
-   stored actions); the edges' policy version advances; an evaluation is run by the edges.
+1. A cloud and three edges with mixed mask periods (P=1, P=2, P=3) in one run: every chunk
+   arrives exactly once; each edge's padded sequences in the replay equal the observations that
+   edge's policy saw (re-simulated from the seeds and the stored actions); the edges' policy
+   version advances; an evaluation is run by the edges; metrics name each edge's P.
 2. A byte-counting TCP relay between the P=3 edge and the router (shared memory off): the edge's
    and the cloud's byte counters agree with it.
 3. Edges started before the cloud lose nothing; the cloud SIGKILLed and restarted on the same logdir
@@ -146,8 +147,8 @@ def outbox_files(folder):
 # 1 + 2: one run, checked twice
 
 @pytest.fixture(scope="module")
-def two_edges(tmp_path_factory):
-    folder = str(tmp_path_factory.mktemp("two_edges"))
+def mixed_edges(tmp_path_factory):
+    folder = str(tmp_path_factory.mktemp("mixed_edges"))
     logdir = os.path.join(folder, "cloud")
     run, port, relay_port = "it1", free_port(), free_port()
     procs = Procs(folder)
@@ -157,12 +158,13 @@ def two_edges(tmp_path_factory):
         procs.start("relay", ["selfdreamer.deploy.relay", "--listen", f"127.0.0.1:{relay_port}", "--target",
                               f"127.0.0.1:{port}", "--report", relay_report, "--deadline", "150"])
         wait_until(lambda: "cloud serving run" in procs.log("cloud"), 60, procs, "the cloud to start")
+        procs.start("p1", edge_args(run, f"tcp/127.0.0.1:{port}", "p1", 1, 3, EPISODES, folder))
         procs.start("p2", edge_args(run, f"tcp/127.0.0.1:{port}", "p2", 2, 1, EPISODES, folder))
         procs.start("p3", edge_args(run, f"tcp/127.0.0.1:{relay_port}", "p3", 3, 2, EPISODES, folder))
-        rc2, rc3 = procs.wait("p2", 150), procs.wait("p3", 150)
-        assert (rc2, rc3) == (0, 0), procs.tail()
-        s2, s3 = summary(folder, "p2"), summary(folder, "p3")
-        total = s2["counters"]["steps"] + s3["counters"]["steps"]
+        rcs = procs.wait("p1", 150), procs.wait("p2", 150), procs.wait("p3", 150)
+        assert rcs == (0, 0, 0), procs.tail()
+        s1, s2, s3 = summary(folder, "p1"), summary(folder, "p2"), summary(folder, "p3")
+        total = s1["counters"]["steps"] + s2["counters"]["steps"] + s3["counters"]["steps"]
         wait_until(lambda: any(r["policy_steps"] >= total for r in records(logdir)), 30, procs,
                    "the cloud's replay to hold every step")
         wait_until(lambda: records(logdir, "eval"), 60, procs, "an evaluation record")
@@ -171,22 +173,24 @@ def two_edges(tmp_path_factory):
         assert procs.stop("relay") == 0
         with open(relay_report) as fh:
             relay = json.load(fh)
-        yield {"folder": folder, "logdir": logdir, "s2": s2, "s3": s3, "relay": relay, "logs": procs.tail()}
+        yield {"folder": folder, "logdir": logdir, "s1": s1, "s2": s2, "s3": s3, "relay": relay,
+               "logs": procs.tail()}
     finally:
         procs.close()
 
 
-def test_1_every_chunk_exactly_once_padding_and_weights(two_edges):
-    s2, s3, logdir = two_edges["s2"], two_edges["s3"], two_edges["logdir"]
+def test_1_every_chunk_exactly_once_padding_and_weights(mixed_edges):
+    s1, s2, s3, logdir = mixed_edges["s1"], mixed_edges["s2"], mixed_edges["s3"], mixed_edges["logdir"]
     store, stored = stored_chunks(logdir)
-    want = expected_chunks(s2, s3)
+    want = expected_chunks(s1, s2, s3)
     assert len(stored) == len(set(stored)) == len(want) and set(stored) == want
-    assert len(want) == EPISODES * 3 * 2                     # 21 steps in chunks of 8: 3 per episode
+    assert len(want) == EPISODES * 3 * 3                     # 21 steps in chunks of 8: 3 per episode
+    assert {e.episode_id.split("-")[0]: store.load(e).period for e in store.entries()} == {"p1": 1, "p2": 2, "p3": 3}
 
     # the padded sequences are exactly what the edges' policies saw: re-simulate each edge's env
     from selfdreamer.edge.env import MaskedEnv
     replay = Replay(store)
-    for s, period, seed in ((s2, 2, 1), (s3, 3, 2)):
+    for s, period, seed in ((s1, 1, 3), (s2, 2, 1), (s3, 3, 2)):
         cfg = load_config("debug", overrides=ENV_SET + [f"env.mask_period={period}"])
         with MaskedEnv(cfg.env, seed=seed) as env:
             for eid, ret, _, steps, _ in s["episodes"]:
@@ -200,7 +204,7 @@ def test_1_every_chunk_exactly_once_padding_and_weights(two_edges):
                 assert np.allclose([st.reward for st in seen], ep["reward"]) and np.isclose(ret, ep["reward"].sum())
 
     # weights came back and the edges acted with them
-    for s in (s2, s3):
+    for s in (s1, s2, s3):
         c = s["counters"]
         assert c["policy_version"] >= 1 and c["swaps"] >= 1 and c["weights_refused"] == 0
         versions = [v for _, _, v, _, _ in s["episodes"]]
@@ -217,11 +221,15 @@ def test_1_every_chunk_exactly_once_padding_and_weights(two_edges):
         assert {k for k in r if not k.startswith("loss/")} <= set(METRICS_FIELDS), set(r) - set(METRICS_FIELDS)
     ev = records(logdir, "eval")[0]
     assert ev["eval_policy_version"] >= 1 and ev["eval_episodes"] == 2 and np.isfinite(ev["eval_return"])
-    assert s2["counters"]["eval_episodes"] + s3["counters"]["eval_episodes"] >= 2
+    assert s1["counters"]["eval_episodes"] + s2["counters"]["eval_episodes"] + s3["counters"]["eval_episodes"] >= 2
+    # per-edge P, from the edges' statistics, in the metrics
+    assert [s["counters"]["mask_period"] for s in (s1, s2, s3)] == [1, 2, 3]
+    assert records(logdir)[-1]["edge_periods"] == {"p1": 1, "p2": 2, "p3": 3}
 
 
-def test_2_byte_counters_agree_with_an_independent_meter(two_edges):
-    s2, s3, relay, logdir = two_edges["s2"], two_edges["s3"], two_edges["relay"], two_edges["logdir"]
+def test_2_byte_counters_agree_with_an_independent_meter(mixed_edges):
+    s1, s2, s3 = mixed_edges["s1"], mixed_edges["s2"], mixed_edges["s3"]
+    relay, logdir = mixed_edges["relay"], mixed_edges["logdir"]
     c3 = s3["counters"]
     store, _ = stored_chunks(logdir)
     # the edge's own accounting: what it uploaded is what the store holds for it, byte for byte
@@ -229,8 +237,8 @@ def test_2_byte_counters_agree_with_an_independent_meter(two_edges):
     stored3 = sum(e.size for e in store.entries() if e.episode_id in ids3)
     assert c3["wire_bytes"] == c3["acked_bytes"] == stored3
     last = records(logdir)[-1]
-    assert last["bytes_stored"] == s2["counters"]["acked_bytes"] + c3["acked_bytes"]
-    assert last["bytes_received"] == s2["counters"]["sent_bytes"] + c3["sent_bytes"]
+    assert last["bytes_stored"] == s1["counters"]["acked_bytes"] + s2["counters"]["acked_bytes"] + c3["acked_bytes"]
+    assert last["bytes_received"] == s1["counters"]["sent_bytes"] + s2["counters"]["sent_bytes"] + c3["sent_bytes"]
     # the meter sees zenoh's framing on top of the payloads, and nothing else
     up, down = relay["up"], relay["down"]
     assert c3["net_bytes_out"] <= up <= c3["net_bytes_out"] * 1.03 + 30_000, (up, c3["net_bytes_out"])

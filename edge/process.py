@@ -1,0 +1,302 @@
+"""One edge of Algorithm 1, its parts wired together: env, actor, outbox, uplink, weights, evals.
+
+    proc = EdgeProcess(cfg, net, stop, env=env)   # net: a Transport (or protocol/fake.py's)
+    proc.start()                                  # token, uplink, weights, eval requests, stats
+    status = proc.run(episodes=10)                # the exit status (0, 1, 3), as selfdreamer-edge's
+    for step in proc.steps(): ...                 # or: the caller owns the loop
+    proc.close()
+
+`edge/api.py` (the `Edge` class) builds one from keyword arguments and owns its transport;
+`edge/cli.py` (selfdreamer-edge) is a thin layer over that.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import sys
+import tempfile
+import threading
+import time
+import zlib
+
+import numpy as np
+
+from selfdreamer.protocol import EdgeStats, EvalRequest, EvalResult, ProtocolError, decode, encode, keys
+
+log = logging.getLogger("selfdreamer.edge")
+
+MAX_RETURN_ROWS = 50                   # EdgeStats.returns keeps the latest rows (the cloud dedupes)
+
+
+def eval_seed(cfg, edge_id: str) -> int:
+    """Eval episodes: fixed seeds (as the single-process loop), distinct per edge."""
+    return cfg.train.eval_seed + zlib.crc32(edge_id.encode()) % 1_000_003
+
+
+class EdgeProcess:
+    """The edge's parts wired together; `run()` returns the exit status.
+
+    `env`: the training env (default: make_env(cfg.env, cfg.train.seed)); `envs(seed, eval)` makes
+    an eval episode's env (default: make_env), closed after each evaluation."""
+
+    def __init__(self, cfg, net, stop: threading.Event, identity=None, env=None, envs=None):
+        from selfdreamer.common.policy import Policy
+        from selfdreamer.common.weights import fingerprint
+        from .actor import Actor, item_ids
+        from .envs import make_env
+        from .episode import EpisodeMeta
+        from .outbox import Outbox
+        from .uplink import Uplink
+        from .weights import WeightsReceiver
+
+        self.cfg, self.net, self.stop = cfg, net, stop
+        e = cfg.edge
+        self.run_id, self.edge_id = cfg.transport.run_id, e.edge_id
+        self.t0 = time.monotonic()
+        self.deadline = self.t0 + e.deadline_s if e.deadline_s > 0 else float("inf")
+        outdir = e.outbox or os.path.join(tempfile.gettempdir(), f"selfdreamer-outbox-{self.run_id}-{self.edge_id}")
+        envs = envs or (lambda seed, eval: make_env(cfg.env, seed, eval=eval))
+        self._owns_env = env is None                    # an env handed in stays its owner's to close
+        self.env = env if env is not None else envs(cfg.train.seed, False)
+        self.outbox = Outbox(outdir, e.outbox_max_bytes)
+        # eval episodes: a fresh env per request with fixed seeds, distinct per edge
+        self._make_eval_env = lambda: envs(eval_seed(cfg, self.edge_id), True)
+        action_dim = self.env.action_dim
+        fp = fingerprint(cfg.model, action_dim)
+        verifier = state_file = None
+        if identity is not None:                          # --secure: signed weights, versions only go up
+            from selfdreamer.protocol.signing import Verifier, load_verify_key
+            verifier = Verifier(load_verify_key(identity.verify_key))
+            state_file = os.path.join(outdir, "weights-version.json")
+        self.weights = WeightsReceiver(net, self.run_id, lambda: Policy(cfg.model, action_dim).eval(), fp,
+                                       stale_after_s=max(2.0, 3 * cfg.cloud.stats_every_s),
+                                       verifier=verifier, state_file=state_file)
+        meta = EpisodeMeta(self.run_id, self.edge_id, self.env.task, self.env.period, self.env.phase)
+        self.actor = Actor(self.env, self.weights, self.outbox, meta, e.chunk_steps, seed=cfg.train.seed,
+                           step_hz=e.step_hz)
+        self.uplink = Uplink(net, self.outbox, keys.ingest(self.run_id, self.edge_id), in_flight=e.in_flight,
+                             timeout=e.ack_timeout_s, retry_min=e.retry_min_s, retry_max=e.retry_max_s,
+                             item_ids=item_ids, seed=cfg.train.seed)
+        self.returns: list[list] = []   # [env_step: int, return: float, policy_version: int, eval: 0/1]
+        self.t_run = 0.0                                  # wall clock when the control loop began
+        self.episode_log: list[list] = []            # [episode_id, return, policy_version, steps, chunks]
+        self._evals: queue.Queue = queue.Queue(16)
+        self._last_eval_id = -1
+        self.bad_messages = 0
+        self.learner_wait_s = 0.0
+        self._mismatch_told = -1e9
+        self._told_short = False
+        log.info("edge %s: task %s, P=%d, run %s, server %s, outbox %s (%d chunks waiting), fingerprint %s",
+                 self.edge_id, self.env.task, self.env.period, self.run_id, e.server, outdir,
+                 self.outbox.depth(), fp)
+
+    # -- network wiring ------------------------------------------------------------------------
+    def start(self) -> None:
+        self.net.token(keys.alive(self.run_id, self.edge_id))
+        self.uplink.start()
+        self.weights.start()
+        self.net.subscribe(keys.eval_request(self.run_id), self._on_eval_request, queue_size=16)
+        threading.Thread(target=self._stats_loop, name="edge-stats", daemon=True).start()
+
+    def _on_eval_request(self, msg) -> None:
+        try:
+            req = decode(msg.payload, expect=EvalRequest)
+        except ProtocolError as exc:
+            self.bad_messages += 1
+            log.warning("ignoring a malformed eval request: %s", exc)
+            return
+        if req.run_id != self.run_id or req.request_id <= self._last_eval_id:
+            return                                    # repeated announcements of one request
+        self._last_eval_id = req.request_id
+        try:
+            self._evals.put_nowait(req)
+        except queue.Full:
+            log.warning("eval request %d dropped: %d requests already waiting", req.request_id, self._evals.qsize())
+
+    def counters(self) -> dict[str, float]:
+        a, up = self.actor, self.uplink.stats.snapshot()
+        out = {"steps": a.steps, "env_steps": a.env_steps, "episodes": a.episodes,
+               "eval_episodes": a.eval_episodes, **a.bandwidth.as_counters(),
+               "sent_bytes": up["sent_bytes"], "acked_bytes": up["acked_bytes"], "acked": up["acked"],
+               "duplicates": up["duplicates"], "rejected": up["rejected"], "retries": up["retries"],
+               "outbox_depth": self.outbox.depth(), "outbox_bytes": self.outbox.bytes(),
+               "quarantined": self.outbox.quarantined, "backpressure_s": self.outbox.waited_s,
+               "act_s": a.act_s, "env_s": a.env_s, "uptime_s": time.monotonic() - self.t0,
+               "bad_messages": self.bad_messages, "learner_wait_s": self.learner_wait_s,
+               "architecture_mismatch": 1.0 if self.weights.mismatch else 0.0,
+               "mask_period": self.env.period}
+        out.update(self.weights.snapshot())             # weights_bytes, policy_version, swaps, ...
+        net = self.net.counters.snapshot()
+        out["net_bytes_out"], out["net_bytes_in"] = net["bytes_out"], net["bytes_in"]
+        return {k: float(v) for k, v in out.items()}
+
+    def _stats_loop(self) -> None:
+        key = keys.edge_stats(self.run_id, self.edge_id)
+        while not self.stop.wait(self.cfg.edge.stats_every_s):
+            self.publish_stats(key)
+
+    def publish_stats(self, key=None) -> None:
+        key = key or keys.edge_stats(self.run_id, self.edge_id)
+        msg = EdgeStats(run_id=self.run_id, edge_id=self.edge_id, time=time.time(),
+                        counters=self.counters(), returns=self.returns[-MAX_RETURN_ROWS:])
+        try:
+            self.net.put(key, encode(msg))
+        except Exception as exc:                        # statistics are best effort
+            log.debug("stats not sent: %s", exc)
+
+    # -- the loop ------------------------------------------------------------------------------
+    def _run_eval(self, req: EvalRequest) -> None:
+        from .actor import Actor
+        from .episode import EpisodeMeta
+        rets, versions = [], []
+        with self._make_eval_env() as env:
+            meta = EpisodeMeta(self.run_id, self.edge_id, env.task, env.period, env.phase)
+            actor = Actor(env, self.weights, None, meta, self.cfg.edge.chunk_steps, seed=req.request_id,
+                          step_hz=self.cfg.edge.step_hz)
+            for _ in range(req.episodes):
+                if self._out_of_time():
+                    return
+                res = actor.run_episode(self.stop, eval=True)
+                if res is None:
+                    return
+                rets.append(res.ret)
+                versions.append(res.policy_version)
+                self.actor.eval_episodes += 1
+        version = min(versions) if versions else -1
+        for r in rets:
+            self.returns.append([int(req.env_step), float(r), int(version), 1])
+        result = EvalResult(run_id=self.run_id, edge_id=self.edge_id, request_id=req.request_id,
+                            policy_version=version, env_step=req.env_step,
+                            returns=np.asarray(rets, np.float32))
+        self.net.put(keys.eval_result(self.run_id, self.edge_id), encode(result), block=True)
+        log.info("eval %d: %d episodes with policy v%d, mean return %.1f", req.request_id, len(rets),
+                 version, sum(rets) / max(1, len(rets)))
+
+    def _wait_for_learner(self) -> None:
+        """edge.max_cloud_lag: keep the train ratio in wall-clock terms, like the single-process loop,
+        by not collecting while the learner owes many updates. Stale or missing stats never block."""
+        limit = self.cfg.edge.max_cloud_lag
+        told, t0 = False, time.monotonic()
+        while limit > 0 and not self._out_of_time():
+            lag, heard = self.weights.cloud_lag
+            if lag <= limit or time.monotonic() - heard > 10.0:
+                break
+            if not told:
+                log.info("learner owes %d updates (> edge.max_cloud_lag %d): pausing the environment", lag, limit)
+                told = True
+            self.stop.wait(0.1)
+        if told:
+            self.learner_wait_s += time.monotonic() - t0
+
+    def _mismatched(self) -> bool:
+        """The cloud trains another architecture: collecting with a random policy would only feed it
+        off-policy data it cannot use well, so stop until matching weights arrive, and say why."""
+        why = self.weights.mismatch
+        if why is None:
+            return False
+        now = time.monotonic()
+        if now - self._mismatch_told > 30.0:
+            self._mismatch_told = now
+            log.error("not collecting training data: %s", why)
+        self.stop.wait(0.5)
+        return True
+
+    def _out_of_time(self) -> bool:
+        return self.stop.is_set() or time.monotonic() > self.deadline
+
+    def _goal(self, episodes: int | None) -> int:
+        """The episode count to reach: `episodes` more (default edge.episodes), 0 = no limit."""
+        n = self.cfg.edge.episodes if episodes is None else episodes
+        return self.actor.episodes + n if n > 0 else 0
+
+    def steps(self, episodes: int | None = None):
+        """Yields every Step of the training episodes (each reset step first) while the edge runs
+        them: until `episodes` more episodes (default edge.episodes; 0 = no limit) are done, the
+        deadline passes or `stop` is set. Eval requests are served between episodes (their steps
+        are not yielded). Leaving the loop early drops the episode in progress."""
+        return self._steps(self._goal(episodes))
+
+    def _steps(self, target: int):
+        if not self.t_run:
+            self.t_run = time.time()
+        while not self._out_of_time() and (target <= 0 or self.actor.episodes < target):
+            try:
+                req = self._evals.get_nowait()
+            except queue.Empty:
+                req = None
+            if req is not None:
+                self._run_eval(req)
+                continue
+            if self._mismatched():
+                continue
+            self._wait_for_learner()
+            res = yield from self.actor.episode(self.stop)
+            if res is None:
+                return
+            self.returns.append([int(self.actor.env_steps), float(res.ret), int(res.policy_version), 0])
+            self.episode_log.append([res.episode_id, res.ret, res.policy_version, res.steps, res.chunks])
+            log.info("episode %d: %s return %.1f, policy v%d, %d chunks, %d wire bytes, outbox %d",
+                     self.actor.episodes, res.episode_id, res.ret, res.policy_version, res.chunks,
+                     res.bytes.wire, self.outbox.depth())
+            self._note_short(res.steps + 1)
+
+    def _note_short(self, steps: int) -> None:
+        """Once: the learner samples windows of train.length steps inside one episode, so episodes
+        shorter than that (a gym task that terminates early) are stored but never trained on."""
+        length = self.cfg.train.length
+        if steps < length and not self._told_short:
+            self._told_short = True
+            log.warning("an episode of %d steps is shorter than train.length %d: the learner trains only "
+                        "on episodes of at least %d steps (lower train.length, on the cloud and here, "
+                        "or env.action_repeat, if episodes end early)", steps, length, length)
+
+    def run(self, episodes: int | None = None) -> int:
+        """steps() to the end; with a number of episodes (default edge.episodes), then wait until
+        every chunk is acknowledged. The exit status of selfdreamer-edge (its docstring)."""
+        self.t_run = self.t_run or time.time()
+        target = self._goal(episodes)
+        for _ in self._steps(target):
+            pass
+        if target <= 0:
+            return 0 if not self.outbox.quarantined else 3
+        return self._finish(target)
+
+    def wait_acked(self) -> bool:
+        """Until every chunk in the outbox is acknowledged (serving eval requests), the deadline
+        passes or `stop` is set; whether the outbox is empty."""
+        while self.outbox.depth() and not self._out_of_time():
+            try:
+                self._run_eval(self._evals.get(timeout=0.2))
+            except queue.Empty:
+                pass
+        return not self.outbox.depth()
+
+    def _finish(self, target: int) -> int:
+        """With a target: wait for every chunk to be acknowledged (serving eval requests)."""
+        self.wait_acked()
+        self.publish_stats()
+        if self.actor.episodes < target:
+            print(f"selfdreamer-edge: stopped after {self.actor.episodes} of {target} episodes "
+                  f"({'signal' if self.stop.is_set() else 'deadline'})", file=sys.stderr)
+            return 1
+        if self.outbox.depth():
+            print(f"selfdreamer-edge: deadline passed with {self.outbox.depth()} chunk(s) not acknowledged "
+                  f"(they stay in {self.outbox.root} and are sent on the next start)", file=sys.stderr)
+            return 1
+        if self.outbox.quarantined:
+            print(f"selfdreamer-edge: {self.outbox.quarantined} chunk(s) rejected by the cloud; see "
+                  f"{self.outbox.quarantine_dir}", file=sys.stderr)
+            return 3
+        return 0
+
+    def stop_threads(self) -> None:
+        self.uplink.stop()
+        self.weights.stop()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.stop_threads()
+        self.outbox.close()
+        if self._owns_env:
+            self.env.close()
