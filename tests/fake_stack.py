@@ -21,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+import zlib
 
 from selfdreamer.protocol import CloudStats, EdgeStats, encode, keys
 from selfdreamer.protocol.transport import SessionSpec, Transport
@@ -82,6 +83,7 @@ def edge_stats(run: str, edge: str, tick: int, period: int, rng: random.Random, 
         "masked_bytes": float(masked), "wire_bytes": float(wire[0]),
         "weights_bytes": float(120_000 * version), "policy_version": float(version),
         "outbox_depth": float(rng.randint(0, 3)),
+        "mask_period": float(1 + zlib.crc32(edge.encode()) % 3),     # edges of one run may differ
     }, returns=returns[-50:])
 
 

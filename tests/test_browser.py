@@ -82,6 +82,10 @@ def test_charts_hold_data_in_a_real_browser(live_dashboard):
     assert body_attr(dom, "data-edges") == "2"
     assert int(body_attr(dom, "data-updates")) >= 2           # it polled and redrew
     assert 'data-edge="edge-1"' in dom and 'data-edge="edge-2"' in dom
+    import zlib                                   # each edge's own mask period, as fake_stack sends it
+    for edge in ("edge-1", "edge-2"):
+        row = dom.split(f'data-edge="{edge}"', 1)[1].split("</tr>", 1)[0]
+        assert f"<td>P={1 + zlib.crc32(edge.encode()) % 3}</td>" in row, row
     assert "no edge has reported yet" not in dom
 
 

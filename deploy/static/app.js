@@ -129,7 +129,8 @@ function updateTable(state, colours) {
     const last = train.length ? train[train.length - 1][1] : null;
     const rate = (e.series.steps_per_s || []).slice(-1)[0];
     const lag = version !== undefined && c.policy_version !== undefined ? version - c.policy_version : null;
-    const cells = [num(c.env_steps !== undefined ? c.env_steps : c.steps), rate ? fmtNum(rate[1]) : "–", num(c.episodes), num(last),
+    const cells = [c.mask_period !== undefined ? `P=${c.mask_period}` : "–",
+                   num(c.env_steps !== undefined ? c.env_steps : c.steps), rate ? fmtNum(rate[1]) : "–", num(c.episodes), num(last),
                    num(c.policy_version), num(lag), num(c.outbox_depth),
                    c.raw_bytes !== undefined ? fmtBytes(c.raw_bytes) : "–",
                    c.wire_bytes !== undefined ? fmtBytes(c.wire_bytes) : "–",
@@ -140,7 +141,7 @@ function updateTable(state, colours) {
            `<td>${dot}</td>` + cells.map(v => `<td>${v}</td>`).join("") + "</tr>";
   });
   document.querySelector("#edges tbody").innerHTML = rows.join("") ||
-    `<tr><td colspan="13">no edge has reported yet</td></tr>`;
+    `<tr><td colspan="14">no edge has reported yet</td></tr>`;
 }
 
 function render(state) {
