@@ -116,7 +116,7 @@ def run(args) -> dict:
     learners, batches, timers = {}, {}, {}
     for algo in args.algos:
         cfg = make_cfg(args.preset, algo, args.set)
-        learners[algo] = Learner(cfg, args.action_dim, device, seed=0)
+        learners[algo] = Learner.of(cfg, args.action_dim, device, seed=0)
         batches[algo] = synthetic_batch(cfg, args.action_dim, seed=0)
         timers[algo] = learners[algo].timer = SectionTimer(sync, args.clock)
     for _ in range(args.warmup):

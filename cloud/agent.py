@@ -1,6 +1,6 @@
 """The learner: one world-model update, then one actor-critic update, per call (reference Agent.train).
 
-    learner = Learner(cfg, action_dim, device="cpu", seed=0)
+    learner = Learner(cfg.model, cfg.agent, cfg.train, action_dim, device="cpu", seed=0)   # or Learner.of(cfg, ...)
     metrics = learner.update(batch)        # dict[str, float]
     learner.policy                         # the common Policy; the learner trains it in place
 
@@ -27,8 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from selfdreamer.common.config import Config
-from selfdreamer.common.config.agent import ALGOS
+from selfdreamer.common.config import AgentConfig, Config, ModelConfig, TrainConfig
 from selfdreamer.common.dists import diag_gaussian_entropy, unit_normal_nll
 from selfdreamer.common.encoder import ConvEncoder, preprocess_image
 from selfdreamer.common.heads import MLP
@@ -46,15 +45,15 @@ VIEWS = ("selfdreamer", "dreamerpro")          # algorithms with two augmented v
 
 
 class Learner:
-    def __init__(self, cfg: Config, action_dim: int, device: str | torch.device | None = None,
-                 seed: int | None = None):
-        self.cfg = cfg
-        self.algo = cfg.agent.algo
+    def __init__(self, model: ModelConfig, agent: AgentConfig, train: TrainConfig, action_dim: int,
+                 device: str | torch.device | None = None, seed: int | None = None):
+        """The sections it uses, each as load_config validated it (common/config/validate.py)."""
+        self.model_cfg, self.agent_cfg, self.train_cfg = model, agent, train
+        self.algo = agent.algo
         self.action_dim = int(action_dim)
-        self.device = torch.device(device if device is not None else cfg.train.device)
-        self._check_config(cfg)
-        self.amp_enabled = self.device.type == "cuda" and cfg.train.precision == "bf16"
-        seed = cfg.train.seed if seed is None else int(seed)
+        self.device = torch.device(device if device is not None else train.device)
+        self.amp_enabled = self.device.type == "cuda" and train.precision == "bf16"
+        seed = train.seed if seed is None else int(seed)
         self._cpu_rng = torch.Generator().manual_seed(seed).get_state()
         self._cuda_rng = None                 # on CUDA: seeded from `seed` on first use
         self._seed = seed
@@ -62,34 +61,24 @@ class Learner:
         self.timer: Callable[[str], contextlib.AbstractContextManager] | None = None
         with self._rng_scope():
             self._build()
-        self._compile = bool(cfg.train.compile)
+        self._compile = bool(train.compile)
         self._observe = self.policy.rssm.observe
         self._imagine = imagine
         if self._compile:
             self._observe = torch.compile(self.policy.rssm.observe, dynamic=False)
             self._imagine = torch.compile(imagine, dynamic=False)
 
-    # ------------------------------------------------------------------ construction
-    def _check_config(self, cfg: Config) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"agent.algo: unknown algorithm {self.algo!r} (known: {', '.join(ALGOS)})")
-        want = "embed" if self.algo == "tpc" else "full"
-        if cfg.model.rssm.posterior != want:
-            raise ValueError(
-                f"agent.algo={self.algo} needs model.rssm.posterior={want} (TPC's posterior reads only the "
-                f"embedding; every other algorithm's reads [h, embed]), got {cfg.model.rssm.posterior!r}")
-        if cfg.model.encoder.image_size != cfg.env.image_size:
-            raise ValueError(f"model.encoder.image_size {cfg.model.encoder.image_size} != env.image_size "
-                             f"{cfg.env.image_size}")
-        if self.algo in VIEWS and cfg.train.length <= cfg.agent.proto.warm_up:
-            raise ValueError(f"train.length {cfg.train.length} must exceed agent.proto.warm_up "
-                             f"{cfg.agent.proto.warm_up}")
+    @classmethod
+    def of(cls, cfg: Config, action_dim: int, device: str | torch.device | None = None,
+           seed: int | None = None) -> "Learner":
+        return cls(cfg.model, cfg.agent, cfg.train, action_dim, device, seed)
 
+    # ------------------------------------------------------------------ construction
     def _cuda_index(self) -> int:
         return self.device.index if self.device.index is not None else torch.cuda.current_device()
 
     def _build(self) -> None:
-        m, a, dev = self.cfg.model, self.cfg.agent, self.device
+        m, a, dev = self.model_cfg, self.agent_cfg, self.device
         self.policy = Policy(m, self.action_dim)
         feat, embed = self.policy.rssm.feat_dim, self.policy.encoder.out_dim
         self.reward_head = MLP(feat, 1, m.reward.layers, m.reward.units, m.reward.act)
@@ -136,7 +125,7 @@ class Learner:
         self.scales = self._loss_scales()
 
     def _loss_scales(self) -> dict[str, float]:
-        s, a = self.cfg.agent.loss_scales, self.cfg.agent
+        s, a = self.agent_cfg.loss_scales, self.agent_cfg
         scales = {"reward": s.reward}
         if self.algo != "tpc":
             scales["kl"] = s.kl
@@ -184,7 +173,7 @@ class Learner:
             return (v if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))).to(
                 self.device, non_blocking=True)
         image, action, reward, is_first = get("image"), get("action"), get("reward"), get("is_first")
-        size = self.cfg.model.encoder.image_size
+        size = self.model_cfg.encoder.image_size
         if image.dtype != torch.uint8 or image.ndim != 5 or tuple(image.shape[2:]) != (size, size, 3):
             raise ValueError(f"batch image: expected uint8 (B, T, {size}, {size}, 3), got "
                              f"{image.dtype} {tuple(image.shape)}")
@@ -214,7 +203,7 @@ class Learner:
         return out
 
     def _update(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        cfg, views = self.cfg.agent, self.algo in VIEWS
+        cfg, views = self.agent_cfg, self.algo in VIEWS
         policy, rssm = self.policy, self.policy.rssm
         with self._section("preprocess"):
             image = preprocess_image(data["image"])                              # (B, T, 3, H, W)

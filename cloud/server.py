@@ -255,7 +255,7 @@ class CloudServer:
 
     # -- learner -------------------------------------------------------------------------------
     def _build_learner(self, action_dim: int) -> None:
-        self.learner = Learner(self.cfg, action_dim, device=self.device)
+        self.learner = Learner.of(self.cfg, action_dim, device=self.device)
         fp = fingerprint(self.cfg.model, action_dim)
         self.publisher = WeightsPublisher(self.net, self.run_id, fp, dtype=self.cfg.cloud.weights_dtype,
                                           every=self.cfg.cloud.publish_every, budget=self.cfg.cloud.downlink_budget,

@@ -177,7 +177,7 @@ class Trainer:
         if (self.env.max_steps + 1) < t.length:
             raise ValueError(f"train.length {t.length} exceeds an episode's {self.env.max_steps + 1} steps "
                              f"(env.time_limit {cfg.env.time_limit} / action_repeat {cfg.env.action_repeat})")
-        self.learner = Learner(cfg, self.env.action_dim, t.device, t.seed)
+        self.learner = Learner.of(cfg, self.env.action_dim, t.device, t.seed)
         # the edge's acting loop, on the learner's policy once prefill is over, into the replay
         self.weights = LearnerWeights(self.learner)
         self.sink = ReplaySink(self.store, self.replay, _rules(cfg))

@@ -45,7 +45,7 @@ EXPECTED = {
 @pytest.mark.parametrize("algo", sorted(EXPECTED))
 def test_every_algorithm_trains_with_finite_losses(algo):
     cfg = _cfg(algo)
-    learner = Learner(cfg, A, "cpu", seed=0)
+    learner = Learner.of(cfg, A, "cpu", seed=0)
     before = _params(learner)
     for i in range(3):
         metrics = learner.update(_batch(cfg, seed=i))
@@ -62,10 +62,10 @@ def test_every_algorithm_trains_with_finite_losses(algo):
 def test_seeded_update_is_deterministic_on_cpu():
     cfg = _cfg()
     batch = _batch(cfg)
-    a = Learner(cfg, A, "cpu", seed=3)
+    a = Learner.of(cfg, A, "cpu", seed=3)
     torch.manual_seed(123)                     # the global RNG must not matter
-    b = Learner(cfg, A, "cpu", seed=3)
-    c = Learner(cfg, A, "cpu", seed=4)
+    b = Learner.of(cfg, A, "cpu", seed=3)
+    c = Learner.of(cfg, A, "cpu", seed=4)
     ma = [a.update(batch) for _ in range(2)]
     torch.rand(10)
     mb = [b.update(batch) for _ in range(2)]
@@ -80,22 +80,22 @@ def test_seeded_update_is_deterministic_on_cpu():
 
 def test_state_dict_round_trip_continues_identically():
     cfg = _cfg()
-    a = Learner(cfg, A, "cpu", seed=0)
+    a = Learner.of(cfg, A, "cpu", seed=0)
     a.update(_batch(cfg, 0))
     state = a.state_dict()
-    b = Learner(cfg, A, "cpu", seed=99)
+    b = Learner.of(cfg, A, "cpu", seed=99)
     b.load_state_dict(state)
     assert b.updates == 1
     assert a.update(_batch(cfg, 1)) == b.update(_batch(cfg, 1))
     pa, pb = _params(a), _params(b)
     assert all(torch.equal(pa[n], pb[n]) for n in pa)
     with pytest.raises(ValueError, match="algo"):
-        Learner(_cfg("dreamer"), A, "cpu").load_state_dict(state)
+        Learner.of(_cfg("dreamer"), A, "cpu").load_state_dict(state)
 
 
 def test_prototype_freeze_then_training():
     cfg = _cfg("dreamerpro", "agent.proto.freeze_iters=2")
-    learner = Learner(cfg, A, "cpu", seed=0)
+    learner = Learner.of(cfg, A, "cpu", seed=0)
     wd = cfg.agent.optim.weight_decay
     for i in range(3):
         before = learner.proto.prototypes.detach().clone()
@@ -107,7 +107,7 @@ def test_prototype_freeze_then_training():
 
 def test_ema_target_is_hard_copied_then_averaged():
     cfg = _cfg("dreamerpro")
-    learner = Learner(cfg, A, "cpu", seed=0)
+    learner = Learner.of(cfg, A, "cpu", seed=0)
     enc, ema = learner.policy.encoder, learner.ema_encoder
     assert not torch.equal(enc.convs[0].weight, ema.convs[0].weight)      # separate random init
     learner.update(_batch(cfg, 0))
@@ -122,7 +122,7 @@ def test_ema_target_is_hard_copied_then_averaged():
 
 def test_slow_target_critic_copied_every_n_updates():
     cfg = _cfg("dreamer", "agent.behavior.slow_target_update=2")
-    learner = Learner(cfg, A, "cpu", seed=0)
+    learner = Learner.of(cfg, A, "cpu", seed=0)
     same = lambda: all(torch.equal(p, q) for p, q in zip(learner.critic.parameters(),
                                                          learner.target_critic.parameters()))
     assert not same()
@@ -137,7 +137,7 @@ def test_slow_target_critic_copied_every_n_updates():
 def test_actor_optimizer_steps_only_the_actor():
     cfg = _cfg("selfdreamer", "agent.optim.model_lr=0", "agent.optim.critic_lr=0",
                "agent.optim.weight_decay=0")
-    learner = Learner(cfg, A, "cpu", seed=0)
+    learner = Learner.of(cfg, A, "cpu", seed=0)
     before = _params(learner)
     learner.update(_batch(cfg))
     after = _params(learner)
@@ -155,7 +155,7 @@ def test_actor_optimizer_steps_only_the_actor():
 
 def test_bad_batches_and_configs_are_named():
     cfg = _cfg()
-    learner = Learner(cfg, A, "cpu")
+    learner = Learner.of(cfg, A, "cpu")
     batch = _batch(cfg)
     with pytest.raises(ValueError, match="action"):
         learner.update(dict(batch, action=batch["action"][..., :1]))
@@ -165,7 +165,7 @@ def test_bad_batches_and_configs_are_named():
         learner.update({k: v for k, v in batch.items() if k != "is_first"})
     assert load_config("debug", overrides=["agent.algo=tpc"]).model.rssm.posterior == "embed"
     with pytest.raises(ValueError, match="model.rssm.posterior=embed"):
-        Learner(load_config("debug", overrides=["agent.algo=tpc", "model.rssm.posterior=full"]), A, "cpu")
+        Learner.of(load_config("debug", overrides=["agent.algo=tpc", "model.rssm.posterior=full"]), A, "cpu")
 
 
 def test_bf16_autocast_path_keeps_state_and_losses_float32():
@@ -173,7 +173,7 @@ def test_bf16_autocast_path_keeps_state_and_losses_float32():
     same code here (no GPU in CI), so dtype mistakes show up without one."""
     from selfdreamer.common.encoder import preprocess_image
     cfg = _cfg("selfdreamer")
-    learner = Learner(cfg, A, "cpu", seed=0)
+    learner = Learner.of(cfg, A, "cpu", seed=0)
     learner.amp_enabled = True
     batch = _batch(cfg)
     metrics = learner.update(batch)

@@ -94,7 +94,7 @@ def _batch(cfg, A, seed=0):
 
 def test_act_gradient_routing_through_the_real_world_model():
     cfg = load_config("debug")
-    learner = Learner(cfg, 2, "cpu", seed=0)
+    learner = Learner.of(cfg, 2, "cpu", seed=0)
     data = _batch(cfg, 2)
     policy = learner.policy
     embed = policy.encoder(preprocess_image(data["image"]))

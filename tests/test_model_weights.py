@@ -1,5 +1,7 @@
 """Edge weight export/import and the architecture fingerprint."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -29,7 +31,7 @@ def test_export_holds_exactly_the_edge_parameters(cfg):
     assert not any(n.startswith(("rssm.img_out", "rssm.img_dist")) for n in names)   # prior head unused
     every = {n for n, _ in policy.named_parameters()}
     assert names == every - {n for n in every if n.startswith(("rssm.img_out", "rssm.img_dist"))}
-    tpc = Policy(replace_path(cfg, "model.rssm.posterior", "embed").model, 2)
+    tpc = Policy(dataclasses.replace(cfg.model, rssm=dataclasses.replace(cfg.model.rssm, posterior="embed")), 2)
     assert any(n.startswith("rssm.img_dist") for n in export_policy(tpc))         # needs prior std
 
 

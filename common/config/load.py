@@ -183,7 +183,10 @@ def _derived_defaults(tree: dict) -> dict:
 
 
 def replace_path(cfg: Config, path: str, value: Any) -> Config:
-    return config_from_dict(_set_path(config_to_dict(cfg), path, value))
+    """A new Config with one value changed, validated like every other."""
+    new = config_from_dict(_set_path(config_to_dict(cfg), path, value))
+    validate(new)
+    return new
 
 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:

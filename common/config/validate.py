@@ -126,6 +126,9 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.rssm.posterior: {cfg.model.rssm.posterior!r} with agent.algo "
                           f"{cfg.agent.algo!r} (allowed: model.rssm.posterior=embed exactly with agent.algo=tpc, "
                           "TPC's posterior; 'full' otherwise)")
+    if cfg.agent.algo in ("selfdreamer", "dreamerpro") and cfg.train.length <= cfg.agent.proto.warm_up:
+        raise ConfigError(f"train.length: {cfg.train.length} must exceed agent.proto.warm_up "
+                          f"{cfg.agent.proto.warm_up} (the prototype losses drop the first warm_up steps)")
     _choice("env.render", cfg.env.render, RENDERS)
     _choice("train.precision", cfg.train.precision, PRECISIONS)
     _choice("cloud.weights_dtype", cfg.cloud.weights_dtype, WEIGHT_DTYPES)
