@@ -42,7 +42,7 @@ from selfdreamer.cloud.checkpoint import load_run, rng_state, save_run, set_rng_
 from selfdreamer.cloud.ingest import Rules, check_chunk
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
-from selfdreamer.common.config import Config, config_to_dict, load_config, replace_path, save_config
+from selfdreamer.common.config import Config, load_config  # noqa: F401  (load_config: tests read saved configs)
 from selfdreamer.common.metrics import MetricsLogger
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
 from selfdreamer.edge.envs import make_env
