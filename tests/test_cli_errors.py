@@ -43,6 +43,8 @@ def bad_inputs(tmp):
         ("selfdreamer.edge.cli", ["--mask-period", "0"], "env.mask_period: must be in [1, 1000], got 0"),
         ("selfdreamer.edge.cli", ["--edge-id", "a/b"], "edge.edge_id"),
         ("selfdreamer.edge.cli", ["--log-level", "loud"], "not a log level"),
+        ("selfdreamer.edge.cli", ["--set", "edge.outbox_max_bytes=5000"],
+         "edge.outbox_max_bytes: 5000 is below the largest chunk this edge can write"),
         ("selfdreamer.edge.cli", ["--config", str(broken)], "is not valid YAML"),
         ("selfdreamer.deploy.single", ["--mask-period", "-2"] + log, "env.mask_period: must be in [1, 1000], got -2"),
         ("selfdreamer.deploy.single", ["--set", "train.batch=-5"] + log, "train.batch: must be >= 1"),

@@ -110,6 +110,12 @@ def validate(cfg: Config) -> None:
     _number("env.camera", cfg.env.camera, -1, math.inf)
     _number("transport.max_message_bytes", cfg.transport.max_message_bytes, 1 << 16, math.inf)
     _number("transport.tx_queue_data", cfg.transport.tx_queue_data, 1, 16)
+    largest = largest_chunk_bytes(cfg)
+    if cfg.edge.outbox_max_bytes < largest:
+        raise ConfigError(f"edge.outbox_max_bytes: {cfg.edge.outbox_max_bytes} is below the largest chunk this edge "
+                          f"can write ({largest} bytes: edge.chunk_steps {cfg.edge.chunk_steps} steps with "
+                          f"uncompressed {cfg.env.image_size}x{cfg.env.image_size} frames at P={cfg.env.mask_period}) "
+                          f"(allowed: >= {largest}); the edge would wait for room forever")
     if cfg.edge.retry_max_s < cfg.edge.retry_min_s:
         raise ConfigError(f"edge.retry_max_s: must be >= edge.retry_min_s ({cfg.edge.retry_min_s}), "
                           f"got {cfg.edge.retry_max_s}")
@@ -159,6 +165,16 @@ def validate(cfg: Config) -> None:
     if cfg.transport.secure and (tls or cfg.transport.tls_mtls):
         raise ConfigError(f"transport.secure: the identity folder replaces transport.tls_*; remove "
                           f"transport.{(tls or ['tls_mtls'])[0]}")
+
+
+def largest_chunk_bytes(cfg: Config) -> int:
+    """An upper bound of one encoded chunk: every kept frame uncompressed (zstd never grows data by
+    more than a few bytes per block), the largest action vector the wire allows, and the header."""
+    from selfdreamer.protocol.messages import MAX_ACTION_DIM
+    steps = cfg.edge.chunk_steps
+    frames = -(-steps // cfg.env.mask_period)
+    per_step = 4 * (MAX_ACTION_DIM + 2) + 4               # actions, reward, discount, kept index
+    return frames * cfg.env.image_size ** 2 * 3 + steps * per_step + (64 << 10)
 
 
 def check_device(device: str) -> str:
