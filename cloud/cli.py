@@ -163,6 +163,7 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stop.set())
 
     from selfdreamer.protocol.transport import Transport
+    from .checkpoint import CheckpointError
     from .server import CloudServer
     server = None
     try:
@@ -177,6 +178,8 @@ def main(argv=None) -> int:
     except TransportError as exc:
         print(f"selfdreamer-cloud: {exc}", file=sys.stderr)
         return 1 if not stop.is_set() else 0
+    except CheckpointError as exc:                 # no readable checkpoint: refuse rather than start over
+        return cli.fail("selfdreamer-cloud", exc)
     except Exception as exc:
         log.exception("cloud failed")
         print(f"selfdreamer-cloud: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -294,7 +294,7 @@ class CloudServer:
                 "policy_version": self.publisher.version, "eval_request": self.eval.request_id,
                 "next_eval": self.next_eval, "run_id": self.run_id, "time": time.time(),
                 "edges_seen": sorted(self.edges_seen)}
-        save_run(self.logdir, state, meta)
+        save_run(self.logdir, state, meta, keep=self.cfg.cloud.keep_checkpoints)
         self._last_ckpt_updates, self._last_ckpt_time = self.learner.updates, time.monotonic()
         log.info("checkpoint at update %d (%.2fs)", self.learner.updates, time.perf_counter() - t0)
 

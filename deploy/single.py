@@ -223,7 +223,8 @@ class Trainer:
                 "next_eval": self.next_eval, "run_id": RUN_ID, "time": time.time(),
                 "pretrain_done": self.pretrain_done, "last_eval": self.last_eval,
                 "last_eval_step": self.last_eval_step, "replay": self.replay.counters()}
-        save_run(self.logdir, {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta)
+        save_run(self.logdir, {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta,
+                 keep=self.cfg.cloud.keep_checkpoints)
         self.next_checkpoint = self.learner.updates + self.cfg.train.checkpoint_every
         self.timing["checkpoint"] += time.perf_counter() - t
 

@@ -61,6 +61,7 @@ class CloudConfig:
     batch_workers: int = 1                     # with workers > 0: processes that hold the replay and build batches
     eval_timeout_s: float = 600.0              # give up collecting one evaluation's returns after this
     checkpoint_every_s: float = 300.0          # also checkpoint on this clock (plus train.checkpoint_every)
+    keep_checkpoints: int = 2                  # checkpoints kept (checkpoint.pt, checkpoint.1.pt, ...); >= 1
     deadline_s: float = 0.0                    # stop after this long (0 = run until train.steps or a signal)
     accept_periods: tuple[int, ...] = ()       # mask periods P whose chunks ingest accepts (empty = any)
 

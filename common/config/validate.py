@@ -34,6 +34,7 @@ _GE1 = [
     "train.eval_eps", "train.log_every", "train.checkpoint_every", "transport.lease_ms",
     "edge.outbox_max_bytes", "edge.chunk_steps", "edge.in_flight", "cloud.publish_every",
     "cloud.max_chunk_bytes", "cloud.ingest_queue", "cloud.prefetch", "cloud.edge_table_size",
+    "cloud.keep_checkpoints",
 ]
 _GE0 = [
     "train.prefill", "train.pretrain", "train.eval_every", "train.seed", "train.threads",
