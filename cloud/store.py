@@ -135,10 +135,15 @@ class ChunkStore:
         if os.path.exists(final):
             return self._duplicate()
         tmp = os.path.join(self._tmp, f"{os.getpid()}-{uuid.uuid4().hex}.tmp")
-        with open(tmp, "wb") as fh:
-            fh.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(raw)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:              # a full disk (ENOSPC), EIO: leave no partial file behind
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise OSError(exc.errno, f"cannot store chunk {key}: {exc.strerror}", tmp) from None
         try:
             with self._mutex, self._flock():
                 try:

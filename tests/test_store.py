@@ -142,3 +142,43 @@ def test_refresh_sees_other_writers(tmp_path):
     assert [e.episode_id for e in new] == ["a"] and len(reader) == 1
     assert reader.refresh() == []
     assert decode(reader.read_bytes("a", 0)) == make_chunk("a")
+
+
+@pytest.mark.parametrize("fail", ["write", "fsync"])
+def test_a_failed_write_leaves_no_partial_file_names_the_path_and_the_store_goes_on(tmp_path, monkeypatch, fail):
+    """Fault injection at the I/O layer: ENOSPC on write or fsync of a chunk's temporary file."""
+    import builtins
+    import errno
+    from selfdreamer.cloud import store as store_module
+    store = ChunkStore(tmp_path / "s")
+
+    def full(*_):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    class FullFile:                                  # the first bytes land, then the disk is full
+        def __init__(self, path, mode):
+            self.fh = builtins.open(path, mode)
+
+        def write(self, data):
+            self.fh.write(bytes(data[:10]))
+            self.fh.flush()
+            full()
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+    with monkeypatch.context() as m:
+        if fail == "fsync":
+            m.setattr(store_module.os, "fsync", full)
+        else:
+            m.setattr(store_module, "open", FullFile, raising=False)
+        with pytest.raises(OSError) as info:
+            store.put(make_chunk("edge0-ep1"))
+    assert info.value.errno == errno.ENOSPC and str(tmp_path / "s" / "tmp") in str(info.value)
+    assert "cannot store chunk edge0-ep1" in str(info.value)
+    assert os.listdir(tmp_path / "s" / "tmp") == []                 # no partial file left behind
+    assert store.put(make_chunk("edge0-ep1")) == "stored"            # space came back: it goes on
+    assert ("edge0-ep1", 0) in ChunkStore(tmp_path / "s")
