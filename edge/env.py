@@ -45,7 +45,43 @@ class Step:
         return self.discount == 0.0
 
 
-class MaskedEnv:
+class FrameMasking:
+    """What every edge environment shares (DMC here, Gymnasium in gym_env.py): the action check, the
+    Step of index i with its frame rendered only when the masking rule keeps it, the context manager.
+    A subclass sets action_dim, task, period, phase, _index, _last_frame and implements _frame(i)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _check_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float32)
+        where = f"{type(self).__name__}.step"
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"{where}: action shape {a.shape}, expected ({self.action_dim},) for {self.task}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: action is not finite: {a}")
+        if np.any(np.abs(a) > 1.0 + ACTION_TOLERANCE):
+            raise ValueError(f"{where}: action outside [-1, 1]: {a}")
+        return np.clip(a, -1.0, 1.0)
+
+    def _record(self, action: np.ndarray, reward: float, discount: float, is_last: bool) -> Step:
+        i = self._index
+        kept = is_kept(i, self.period, self.phase)
+        frame = None
+        if kept:
+            frame = self._frame(i)
+            frame.setflags(write=False)
+            self._last_frame = frame
+        self._done = is_last
+        assert self._last_frame is not None, "step 0 is always kept"
+        return Step(index=i, obs=self._last_frame, kept=kept, frame=frame, action=action,
+                    reward=reward, discount=discount, is_first=i == 0, is_last=is_last)
+
+
+class MaskedEnv(FrameMasking):
     def __init__(self, cfg: EnvConfig, seed: int, eval: bool = False):
         check_masking(cfg.mask_period, cfg.mask_phase)
         for name in ("action_repeat", "time_limit", "image_size"):
@@ -119,35 +155,9 @@ class MaskedEnv:
         self._renderer.close()
         self._env.close()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float32)
-        if a.shape != (self.action_dim,):
-            raise ValueError(f"MaskedEnv.step: action shape {a.shape}, expected ({self.action_dim},) "
-                             f"for {self.task}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"MaskedEnv.step: action is not finite: {a}")
-        if np.any(np.abs(a) > 1.0 + ACTION_TOLERANCE):
-            raise ValueError(f"MaskedEnv.step: action outside [-1, 1]: {a}")
-        return np.clip(a, -1.0, 1.0)
-
-    def _record(self, action: np.ndarray, reward: float, discount: float, is_last: bool) -> Step:
-        i = self._index
-        kept = is_kept(i, self.period, self.phase)
-        frame = None
-        if kept:
-            frame = self._renderer.render()
-            if self._background is not None:
-                # the background's clock is the step index, so it advances on masked steps too
-                frame = composite(frame, self._background.frame(i))
-            frame.setflags(write=False)
-            self._last_frame = frame
-        self._done = is_last
-        assert self._last_frame is not None, "step 0 is always kept"
-        return Step(index=i, obs=self._last_frame, kept=kept, frame=frame, action=action,
-                    reward=reward, discount=discount, is_first=i == 0, is_last=is_last)
+    def _frame(self, i: int) -> np.ndarray:
+        frame = self._renderer.render()
+        if self._background is not None:
+            # the background's clock is the step index, so it advances on masked steps too
+            frame = composite(frame, self._background.frame(i))
+        return frame

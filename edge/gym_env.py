@@ -25,9 +25,9 @@ import math
 import numpy as np
 
 from selfdreamer.common.config import EnvConfig
-from selfdreamer.protocol.masking import check_masking, is_kept
+from selfdreamer.protocol.masking import check_masking
 
-from .env import ACTION_TOLERANCE, Step
+from .env import FrameMasking, Step
 
 MAX_ACTION_DIM = 64                       # protocol: EpisodeChunk.actions has A in 1..64
 
@@ -57,7 +57,7 @@ def check_action_space(space, task: str) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-class GymEnv:
+class GymEnv(FrameMasking):
     def __init__(self, env, cfg: EnvConfig, seed: int, eval: bool = False, task: str = "gym", owns: bool = True):
         check_masking(cfg.mask_period, cfg.mask_phase)
         for name in ("action_repeat", "time_limit", "image_size"):
@@ -117,22 +117,6 @@ class GymEnv:
             self._env.close()
         self._env = None
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float32)
-        if a.shape != (self.action_dim,):
-            raise ValueError(f"GymEnv.step: action shape {a.shape}, expected ({self.action_dim},) for {self.task}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"GymEnv.step: action is not finite: {a}")
-        if np.any(np.abs(a) > 1.0 + ACTION_TOLERANCE):
-            raise ValueError(f"GymEnv.step: action outside [-1, 1]: {a}")
-        return np.clip(a, -1.0, 1.0)
-
     def _render(self) -> np.ndarray:
         self.renders += 1
         frame = self._env.render()
@@ -148,15 +132,5 @@ class GymEnv:
             frame = cv2.resize(np.ascontiguousarray(frame), (size, size), interpolation=cv2.INTER_AREA)
         return np.array(frame, dtype=np.uint8, order="C")       # our own buffer, whatever the env reuses
 
-    def _record(self, action: np.ndarray, reward: float, discount: float, is_last: bool) -> Step:
-        i = self._index
-        kept = is_kept(i, self.period, self.phase)
-        frame = None
-        if kept:
-            frame = self._render()
-            frame.setflags(write=False)
-            self._last_frame = frame
-        self._done = is_last
-        assert self._last_frame is not None, "step 0 is always kept"
-        return Step(index=i, obs=self._last_frame, kept=kept, frame=frame, action=action,
-                    reward=reward, discount=discount, is_first=i == 0, is_last=is_last)
+    def _frame(self, i: int) -> np.ndarray:
+        return self._render()
