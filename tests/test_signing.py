@@ -40,27 +40,11 @@ def make_chunk(T=5):
                         np.zeros((len(kept), 4, 4, 3), np.uint8))
 
 
+from test_protocol import rejects  # noqa: E402  (one checker of ProtocolError fields)
+
 WEIGHTS = make_weights()
 UNSIGNED = encode(WEIGHTS)
 SIGNED = SIGNER.sign(UNSIGNED)
-
-
-def rejects(field, *words):
-    """pytest.raises(ProtocolError) that also checks the error's field and words of its message."""
-    class Check:
-        def __enter__(self):
-            self.raises = pytest.raises(ProtocolError)
-            self.info = self.raises.__enter__()
-            return self.info
-
-        def __exit__(self, *exc):
-            handled = self.raises.__exit__(*exc)
-            error = self.info.value
-            assert error.field == field, f"field {error.field!r}, expected {field!r}: {error}"
-            for word in words:
-                assert word in str(error), f"{word!r} not in {str(error)!r}"
-            return handled
-    return Check()
 
 
 def resign_envelope(data: bytes, flags: int, signature: bytes) -> bytes:
