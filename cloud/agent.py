@@ -10,8 +10,9 @@ Algorithms (cfg.agent.algo), same sizes and loop:
   dreamer      conv decoder + reconstruction instead of prototypes, one un-augmented view
   tpc          TPC's posterior (model.rssm.posterior=embed) and tpc/csc/spc losses, no KL, one view
 
-One update, top to bottom (see _update):
-  preprocess -> [two views, random shift] -> encoder -> RSSM posterior scan -> losses
+One update, top to bottom (_model_losses, then _update):
+  preprocess -> [two views, random shift] -> encoder -> RSSM posterior scan (agent.mask_aware: the
+  prior at steps whose batch "kept" is False) -> losses
   -> model gradient -> [zero the prototype gradient while frozen] -> model optimiser -> [EMA]
   -> imagination from the detached posteriors -> actor and critic gradients -> their optimisers
   -> [hard copy of the slow critic every slow_target_update updates]
@@ -21,7 +22,7 @@ deterministic on CPU whatever else the process does with torch's global RNG.
 from __future__ import annotations
 
 import contextlib
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -32,7 +33,7 @@ from selfdreamer.common.dists import diag_gaussian_entropy, unit_normal_nll
 from selfdreamer.common.encoder import ConvEncoder, preprocess_image
 from selfdreamer.common.heads import MLP
 from selfdreamer.common.policy import Policy
-from selfdreamer.common.rssm import map_state
+from selfdreamer.common.rssm import State, map_state
 
 from .augment import random_shift
 from .behavior import behavior_losses, imagine
@@ -42,6 +43,16 @@ from .losses.act import transition_pairs
 from .optim import Optimizer
 
 VIEWS = ("selfdreamer", "dreamerpro")          # algorithms with two augmented views + prototypes
+
+
+class ModelPass(NamedTuple):
+    """What Learner._model_losses computed (benchmarks/loss_scale.py reads it too)."""
+    losses: dict[str, torch.Tensor]
+    metrics: dict[str, torch.Tensor]
+    post: State
+    prior: State
+    action: torch.Tensor
+    is_first: torch.Tensor
 
 
 class Learner:
@@ -183,8 +194,16 @@ class Learner:
         if tuple(reward.shape) != (B, T) or tuple(is_first.shape) != (B, T):
             raise ValueError(f"batch reward/is_first: expected ({B}, {T}), got {tuple(reward.shape)} "
                              f"and {tuple(is_first.shape)}")
-        return {"image": image, "action": action.float(), "reward": reward.float(),
-                "is_first": is_first.bool()}
+        out = {"image": image, "action": action.float(), "reward": reward.float(), "is_first": is_first.bool()}
+        if self.agent_cfg.mask_aware:   # which steps hold their own frame (replay: protocol/masking.is_kept)
+            if "kept" not in batch:
+                raise KeyError(f"batch: missing 'kept' (has {sorted(batch)}), which agent.mask_aware=true "
+                               "needs: the replay's batches must say which steps kept their frame")
+            kept = get("kept")
+            if tuple(kept.shape) != (B, T):
+                raise ValueError(f"batch kept: expected ({B}, {T}), got {tuple(kept.shape)}")
+            out["kept"] = kept.bool()
+        return out
 
     # ------------------------------------------------------------------ the update
     def update(self, batch: dict) -> dict[str, float]:
@@ -202,15 +221,26 @@ class Learner:
         out["updates"] = float(self.updates)
         return out
 
-    def _update(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def model_pass(self, batch: dict) -> "ModelPass":
+        """The world model's loss terms on `batch`, graphs kept, nothing stepped: for measuring
+        what each term does (benchmarks/loss_scale.py). Draws from the learner's RNG."""
+        data = self._to_device(batch)
+        with self._rng_scope():
+            return self._model_losses(data)
+
+    def _model_losses(self, data: dict[str, torch.Tensor]) -> "ModelPass":
+        """The world model's forward pass on a batch: every loss term (unscaled), its metrics, the
+        posterior and prior states, and the (view-doubled) actions and is_first they came from."""
         cfg, views = self.agent_cfg, self.algo in VIEWS
         policy, rssm = self.policy, self.policy.rssm
         with self._section("preprocess"):
             image = preprocess_image(data["image"])                              # (B, T, 3, H, W)
             action, reward, is_first = data["action"], data["reward"], data["is_first"]
+            kept = data.get("kept")                        # only with agent.mask_aware
             if views:   # two independently shifted copies, rows [0, B) and [B, 2B)
                 image = random_shift(torch.cat([image, image], 0), cfg.proto.aug_max_delta)
                 action, reward, is_first = (torch.cat([x, x], 0) for x in (action, reward, is_first))
+                kept = None if kept is None else torch.cat([kept, kept], 0)
         with self._section("encoder"):
             with self.amp():
                 embed = policy.encoder(image)
@@ -219,7 +249,7 @@ class Learner:
                         ema_embed = self.ema_encoder(image)
         with self._section("rssm"):
             with self.amp():
-                post, prior = self._observe(embed, action, is_first)
+                post, prior = self._observe(embed, action, is_first, kept=kept)
             feat = rssm.get_feat(post)
 
         losses, metrics = {}, {}
@@ -245,9 +275,16 @@ class Learner:
         if self.algo == "selfdreamer":
             with self._section("act"):
                 out = act_losses(self.act.action, self.act.transition,
-                                 *transition_pairs(action, post.deter, is_first))
+                                 *transition_pairs(action, post.deter, is_first), reduction=cfg.act.reduction)
                 losses["act_action"], losses["act_transition"] = out.pop("act_action"), out.pop("act_transition")
                 metrics.update(out)
+        return ModelPass(losses, metrics, post, prior, action, is_first)
+
+    def _update(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        cfg, views = self.agent_cfg, self.algo in VIEWS
+        policy, rssm = self.policy, self.policy.rssm
+        wm = self._model_losses(data)
+        losses, metrics, post, prior = wm.losses, wm.metrics, wm.post, wm.prior
         model_loss = sum(self.scales[k] * v for k, v in losses.items())
 
         with self._section("wm_backward"):

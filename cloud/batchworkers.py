@@ -1,6 +1,6 @@
 """Training batches prepared in worker processes, handed to the learner through shared memory.
 
-    source = BatchWorkers(n, store_root, batch, length, depth, seed, capacity)
+    source = BatchWorkers(n, store_root, batch, length, depth, seed, memory=ReplayMemory.of(cfg, n))
     batch = source.get(timeout)         # dict of numpy arrays (copied out), or None if none is ready
     source.counters()                   # the replay's counters (Replay.counters keys)
     source.close()
@@ -17,9 +17,15 @@ Counters: every worker publishes its replay's counters into a shared array after
 learner counts a chunk as received once every batch worker holds it (the minimum over workers of
 `policy_steps_added`), so the rate limiter never owes updates on data a worker cannot sample yet.
 
-Memory: each batch worker holds a whole replay (kept frames only), so memory is
-`batch_workers x replay`; the learner's process holds none. One worker samples a paper-size batch
-(50 x 51) far faster than a GPU update consumes it, hence the default of 1.
+Memory: each batch worker holds a whole replay (kept frames only, by default still compressed as
+they came over the wire), so memory is `batch_workers x replay`; the learner's process holds none.
+`memory` (replay.ReplayMemory) says how much each holds; without it, `capacity` ("auto", 0 or
+steps) and `compressed`, an "auto" splitting AUTO_RAM_FRACTION of RAM over the workers. One worker
+samples a paper-size batch (50 x 51) far faster than a GPU update consumes it, hence the default
+of 1 (selfdreamer-bench replay-memory measures it).
+
+Logging: a worker logs to stderr in the programs' format (common/config/cli.py setup_logging), at
+the level the parent's logger has when the workers start.
 
 A worker that dies is restarted with new slots and a new pipe; whatever the dead one had announced
 is discarded with its pipe. Workers are spawned, import no torch, and exit when the cloud does.
@@ -38,7 +44,10 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from .replay import BATCH_KEYS, Replay
+from selfdreamer.common.config.cli import setup_logging
+from selfdreamer.common.config.train import parse_replay_capacity
+
+from .replay import BATCH_KEYS, Replay, ReplayMemory
 from .store import ChunkStore
 
 log = logging.getLogger(__name__)
@@ -70,12 +79,29 @@ def slot_views(buf, layout) -> dict[str, np.ndarray]:
             for key, dtype, shape, offset in layout}
 
 
-def _batch_main(index: int, store_root: str, capacity: int, batch: int, length: int,
-                depth: int, seed: int, free_q, conn, counters) -> None:
+def _fixed_mmap_threshold(nbytes: int = 1 << 20) -> None:
+    """glibc: allocations >= nbytes always get their own mapping, returned when freed. Its default
+    raises the threshold to the largest block freed so far, so the chunk bodies decoded while
+    syncing (3 MB at the paper preset) land in the heap between the small blocks kept, and the
+    holes they leave grew a compressed replay's worker by ~2x what it holds (replay-memory bench).
+    This process makes no other large allocation per step (batches go straight into the slots,
+    decoded chunks reuse their cache buffers), so the mappings cost nothing while sampling."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallopt(-3, nbytes)       # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):                      # not glibc: its allocator, its rules
+        pass
+
+
+def _batch_main(index: int, store_root: str, replay_args: dict, batch: int, length: int,
+                depth: int, seed: int, free_q, conn, counters, log_level: int = logging.WARNING) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)           # the parent decides when workers end
+    setup_logging(log_level)                               # a spawned process starts without handlers
+    _fixed_mmap_threshold()
     parent = os.getppid()
     store = ChunkStore(store_root)
-    replay = Replay(capacity=capacity)
+    replay = Replay(**replay_args)
+    log.info("batch worker %d (pid %d): replay %s", index, os.getpid(), replay.memory.describe())
     rng = np.random.default_rng(seed)
     done = threading.Event()
 
@@ -123,9 +149,7 @@ def _batch_main(index: int, store_root: str, capacity: int, batch: int, length: 
             if slot is None:
                 break
             t0 = time.perf_counter()
-            out = replay.sample(batch, length, rng)
-            for key, view in views[slot].items():
-                view[...] = out[key]
+            replay.sample(batch, length, rng, out=views[slot])   # gathered straight into the slot
             sample_s += time.perf_counter() - t0
             with counters.get_lock():
                 counters[_SAMPLE_S] = sample_s
@@ -162,11 +186,16 @@ class _Worker:
 
 class BatchWorkers:
     def __init__(self, workers: int, store_root: str, batch: int, length: int, depth: int, seed: int,
-                 capacity: int = 0):
+                 capacity: int | str | None = None, compressed: bool | None = None,
+                 memory: ReplayMemory | None = None):
         if workers < 1:
             raise ValueError(f"cloud.batch_workers: must be >= 1 for worker processes, got {workers}")
         self.store_root, self.batch, self.length = store_root, batch, length
-        self.depth, self.seed, self.capacity = max(1, depth), seed, capacity
+        self.depth, self.seed = max(1, depth), seed
+        if capacity is not None:
+            parse_replay_capacity(capacity)                 # a bad value fails here, not in every worker
+        self.replay_args = ({"memory": memory} if memory is not None else
+                            {"capacity": capacity, "compressed": compressed, "copies": workers})
         self.restarts = 0
         self._last = dict.fromkeys(COUNTER_KEYS, 0)
         self._ctx = mp.get_context("spawn")
@@ -191,8 +220,9 @@ class BatchWorkers:
         w.conn, send = self._ctx.Pipe(duplex=False)
         w.proc = self._ctx.Process(
             target=_batch_main, name="selfdreamer-batches", daemon=True,
-            args=(w.index, self.store_root, self.capacity, self.batch, self.length, self.depth,
-                  self.seed + 7919 * w.index + 104729 * w.gen, w.free_q, send, w.counters))
+            args=(w.index, self.store_root, self.replay_args, self.batch, self.length, self.depth,
+                  self.seed + 7919 * w.index + 104729 * w.gen, w.free_q, send, w.counters,
+                  log.getEffectiveLevel()))
         w.proc.start()
         send.close()                       # the worker holds the only writer: its death is EOF here
 

@@ -39,6 +39,7 @@ import os
 import random
 import re
 import shutil
+import tempfile
 from typing import Any
 
 import numpy as np
@@ -83,16 +84,24 @@ class CheckpointError(ValueError):
 SIDECARS = (".sha256", ".json")       # written next to a checkpoint, rotated with it
 
 
-def save_checkpoint(path: str | os.PathLike, state: dict, meta: dict) -> None:
-    """Atomically write {state, meta} to `path` (torch format), its SHA-256 to `path`.sha256 and
-    meta to `path`.json."""
+def _serialize(state: dict, meta: dict) -> tuple[bytes, str]:
     json_text = json.dumps(meta, indent=1, sort_keys=True)      # fails early if meta is not JSON-able
     buffer = io.BytesIO()
     torch.save({"state": _check(state, "state"), "meta": json.loads(json_text)}, buffer)
-    data = buffer.getvalue()
+    return buffer.getvalue(), json_text
+
+
+def _write_sidecars(path: str, data: bytes, json_text: str) -> None:
+    atomic_write(path + ".sha256", (hashlib.sha256(data).hexdigest() + "\n").encode())
+    atomic_write(path + ".json", json_text.encode())
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict, meta: dict) -> None:
+    """Atomically write {state, meta} to `path` (torch format), its SHA-256 to `path`.sha256 and
+    meta to `path`.json."""
+    data, json_text = _serialize(state, meta)
     atomic_write(path, data)
-    atomic_write(os.fspath(path) + ".sha256", (hashlib.sha256(data).hexdigest() + "\n").encode())
-    atomic_write(os.fspath(path) + ".json", json_text.encode())
+    _write_sidecars(os.fspath(path), data, json_text)
 
 
 def _sha256(path: str) -> str:
@@ -213,16 +222,57 @@ def _missing(state: dict, meta: dict, require: tuple[str, ...] = ()) -> list[str
 
 def save_run(logdir: str | os.PathLike, state: dict, meta: dict, keep: int = KEEP) -> None:
     """Write a run's checkpoint, keeping the `keep` latest (>= 1); refuses (ValueError) one that
-    lacks the layout's entries."""
+    lacks the layout's entries.
+
+    The new file is written (and fsynced) beside the others before anything is rotated, so a write
+    that fails (a full disk: OSError, raised) removes its temporary file and leaves every earlier
+    checkpoint as it was; the space it needs is one checkpoint's size, free before the rotation
+    deletes the oldest."""
     path = checkpoint_path(logdir)
     missing = _missing(state, meta)
     if missing:
         raise ValueError(f"{path}: a run checkpoint needs {', '.join(missing)}")
     if int(keep) < 1:
         raise ValueError(f"save_run: keep must be >= 1, got {keep}")
-    os.makedirs(os.fspath(logdir), exist_ok=True)
-    _rotate(os.fspath(logdir), int(keep))
-    save_checkpoint(path, state, meta)
+    logdir = os.fspath(logdir)
+    os.makedirs(logdir, exist_ok=True)
+    data, json_text = _serialize(state, meta)
+    _remove_stale_tmp(logdir)
+    fd, tmp = tempfile.mkstemp(dir=logdir, prefix=CHECKPOINT + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        _rotate(logdir, int(keep))                  # checkpoint.pt stays, hard-linked as checkpoint.1.pt
+        _unlink(path + ".sha256")                   # its sidecar lives on as checkpoint.1.pt.sha256
+        os.replace(tmp, path)
+    except BaseException:
+        _unlink(tmp)
+        raise
+    fsync_dir(logdir)
+    _write_sidecars(path, data, json_text)
+
+
+def _remove_stale_tmp(logdir: str) -> None:
+    """A crash in the middle of a save leaves its temporary file (as big as a checkpoint) behind."""
+    for name in os.listdir(logdir):
+        if name.startswith(CHECKPOINT + ".") and name.endswith(".tmp"):
+            log.warning("removing the temporary file %s of an interrupted checkpoint save",
+                        os.path.join(logdir, name))
+            _unlink(os.path.join(logdir, name))
+
+
+def checkpoint_bytes(logdir: str | os.PathLike) -> int:
+    """Bytes of the run's newest checkpoint with its sidecars (0 when it has none yet)."""
+    paths = checkpoint_paths(logdir)
+    total = 0
+    for suffix in ("", *SIDECARS) if paths else ():
+        try:
+            total += os.stat(paths[0] + suffix).st_size
+        except FileNotFoundError:
+            pass
+    return total
 
 
 def load_run(logdir: str | os.PathLike, map_location: str | torch.device = "cpu",

@@ -13,11 +13,21 @@ quarantines it). Overload answers the transport's `busy` error, which the edge r
 workers' queue is full, or one edge is over its own share (fairness.py: at most
 cloud.edge_max_in_flight of its queries accepted and unanswered, at most cloud.edge_bytes_per_s
 with bursts of cloud.edge_burst_bytes), so that one flooding edge cannot starve the others.
+
+A full disk is overload too, never a rejection (the edge would quarantine a good chunk): below
+cloud.min_free_bytes (store.FreeSpace, checked here and again in the worker right before the
+write) the answer is `busy: storage full`; a write that fails anyway answers `busy: storage full`
+(ENOSPC, EDQUOT) or `busy: I/O error: EIO (...)` (any other OSError), and a bug in the worker
+`busy: internal error: <type>`. Nothing is acknowledged that is not on disk, and ingest resumes
+by itself once there is room. The failures are logged in the cloud with their path, once per
+kind and then at most every 30 s with a count.
 """
 from __future__ import annotations
 
+import errno
 import itertools
 import logging
+import os
 import threading
 import time
 from collections import Counter
@@ -26,8 +36,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from selfdreamer.common.config.tasks import canonical_task, wire_task  # noqa: F401  (re-exported)
+from selfdreamer.common.metrics import LogLimiter
 from selfdreamer.protocol import Ack, EpisodeChunk, ProtocolError, decode, encode, keys
-from selfdreamer.protocol.netvalues import BUSY
+from selfdreamer.protocol.netvalues import BUSY, STORAGE_FULL, busy
 
 from .fairness import RATE, EdgeLimiter
 
@@ -51,8 +62,9 @@ class Rules:
 
 @dataclass(frozen=True)
 class IngestResult:
-    status: str                    # stored | duplicate | rejected
-    reason: str = ""
+    status: str                    # stored | duplicate | rejected | busy (retry later) | error (a bug; retry)
+    reason: str = ""               # rejected: why; busy / error: the reason sent as `busy: <reason>`
+    detail: str = ""               # busy / error: what failed, with its path (for the cloud's log only)
     episode_id: str = "unknown"
     chunk_index: int = 0
     edge_id: str = ""
@@ -86,7 +98,18 @@ def check_chunk(chunk: EpisodeChunk, rules: Rules, key_edge: str) -> str:
     return ""
 
 
-def ingest_one(store, rules: Rules, key_edge: str, raw: bytes) -> IngestResult:
+def storage_reason(exc: OSError) -> str:
+    """The busy reason of a failed store write: `storage full`, or the I/O error by name."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return STORAGE_FULL
+    if not exc.errno:
+        return f"I/O error: {type(exc).__name__}"
+    return f"I/O error: {errno.errorcode.get(exc.errno, str(exc.errno))} ({os.strerror(exc.errno)})"
+
+
+def ingest_one(store, rules: Rules, key_edge: str, raw: bytes, space=None) -> IngestResult:
+    """Decode, check and store one chunk. `space` (a store.FreeSpace) is asked right before the
+    write: below its watermark the chunk is not written (busy). Never raises an OSError."""
     t0 = time.perf_counter()
     if len(raw) > rules.max_bytes:
         return IngestResult("rejected", f"oversized: {len(raw)} bytes > cloud.max_chunk_bytes {rules.max_bytes}",
@@ -100,10 +123,14 @@ def ingest_one(store, rules: Rules, key_edge: str, raw: bytes) -> IngestResult:
     reason = check_chunk(chunk, rules, key_edge)
     if reason:
         return IngestResult("rejected", reason, **ids)
+    if space is not None and space.full():
+        return IngestResult("busy", STORAGE_FULL, **ids)
     try:
         status = store.put(chunk, raw)
     except ValueError as exc:                       # e.g. an id too long for a file name
         return IngestResult("rejected", f"unstorable: {exc}", **ids)
+    except OSError as exc:                          # a full disk, EIO: not the chunk's fault, retried
+        return IngestResult("busy", storage_reason(exc), detail=str(exc), **ids)
     steps = len(chunk.rewards) - int(chunk.first_step == 0)
     return IngestResult(status, "", policy_steps=steps, reward_sum=float(np.sum(chunk.rewards, dtype=np.float64)),
                         policy_version=chunk.policy_version, chunk_count=chunk.chunk_count,
@@ -119,6 +146,9 @@ class IngestCounters:
     busy: int = 0                  # the workers' queue was full
     busy_edge_in_flight: int = 0   # the edge had cloud.edge_max_in_flight unanswered (or the edge table was full)
     busy_edge_rate: int = 0        # the edge's byte bucket (cloud.edge_bytes_per_s) was empty
+    busy_storage: int = 0          # storage: below cloud.min_free_bytes, or a store write failed
+    store_errors: int = 0          # store writes that raised an OSError (ENOSPC, EIO, ...)
+    errors: int = 0                # a worker failed (a bug): answered busy, logged
     bytes_received: int = 0
     bytes_stored: int = 0
     policy_steps: int = 0
@@ -128,21 +158,25 @@ class IngestCounters:
         return {"ingest_requests": self.requests, "chunks_stored": self.stored,
                 "chunks_duplicate": self.duplicates, "chunks_rejected": self.rejected,
                 "ingest_busy": self.busy, "ingest_busy_edge_in_flight": self.busy_edge_in_flight,
-                "ingest_busy_edge_rate": self.busy_edge_rate, "bytes_received": self.bytes_received,
+                "ingest_busy_edge_rate": self.busy_edge_rate, "ingest_busy_storage": self.busy_storage,
+                "ingest_store_errors": self.store_errors, "ingest_errors": self.errors,
+                "bytes_received": self.bytes_received,
                 "bytes_stored": self.bytes_stored, "policy_steps_stored": self.policy_steps}
 
 
 class IngestService:
     """The ingest queryable. `pool` has `submit(token, key_edge, raw) -> bool` and calls
     `on_result(token, IngestResult)` from its own thread (see workers.py). The `edge_*` limits are
-    those of CloudConfig (fairness.py); a negative one raises ValueError naming its key."""
+    those of CloudConfig (fairness.py); a negative one raises ValueError naming its key. `space`
+    (a store.FreeSpace, or None) refuses every query with `busy: storage full` while it is full."""
 
     def __init__(self, transport, run_id: str, pool, *, queue_size: int = 256,
                  max_bytes: int = 32 << 20, on_stored=None, pending_timeout_s: float = 120.0,
                  edge_max_in_flight: int = 8, edge_bytes_per_s: float = 0.0, edge_burst_bytes: int = 64 << 20,
-                 edge_table_size: int = 4096, clock=time.monotonic):
+                 edge_table_size: int = 4096, clock=time.monotonic, space=None):
         self.fair = EdgeLimiter(edge_max_in_flight, edge_bytes_per_s, edge_burst_bytes, edge_table_size, clock)
-        self.run_id, self.pool, self.max_bytes = run_id, pool, max_bytes
+        self.run_id, self.pool, self.max_bytes, self.space = run_id, pool, max_bytes, space
+        self._errors = LogLimiter(log, every_s=30.0)
         self.on_stored = on_stored or (lambda result: None)
         self.pending_timeout_s = pending_timeout_s
         self.counters = IngestCounters()
@@ -165,6 +199,12 @@ class IngestService:
         if len(req.payload) > self.max_bytes:       # no need to ship it to a worker
             self._reply(req, IngestResult("rejected", f"oversized: {len(req.payload)} bytes > "
                                           f"cloud.max_chunk_bytes {self.max_bytes}", nbytes=len(req.payload)))
+            return
+        if self.space is not None and self.space.full():     # not handed to a worker: retried later
+            with self._lock:
+                self.counters.busy_storage += 1
+            req.reply_error(busy(STORAGE_FULL))
+            self._expire()
             return
         why = self.fair.admit(key_edge, len(req.payload))
         if why:                                     # over this edge's share: not stored, retried later
@@ -196,6 +236,9 @@ class IngestService:
         self._reply(entry[0], result)
 
     def _reply(self, req, result: IngestResult) -> None:
+        if result.status in ("busy", "error"):
+            self._reply_busy(req, result)
+            return
         with self._lock:
             c = self.counters
             if result.status == "stored":
@@ -215,6 +258,22 @@ class IngestService:
             except Exception:
                 log.exception("on_stored failed")
         req.reply(result.ack(self.run_id))
+
+    def _reply_busy(self, req, result: IngestResult) -> None:
+        """Not stored, not the chunk's fault: `busy: <reason>`, so the edge keeps it and retries."""
+        with self._lock:
+            if result.status == "busy":
+                self.counters.busy_storage += 1
+            else:
+                self.counters.errors += 1
+            if result.detail and result.status == "busy":
+                self.counters.store_errors += 1
+        if result.detail:                           # the write itself failed (or the worker did)
+            if result.reason == STORAGE_FULL and self.space is not None:
+                self.space.note_full()              # refuse at the door until there is room again
+            self._errors.warning(result.reason, "ingest on %s: %s: %s; answered busy, the edge retries",
+                                 req.key, result.reason, result.detail)
+        req.reply_error(busy(result.reason))
 
     def _log_reject(self, key: str, reason: str) -> None:
         now = time.monotonic()                      # rate-limited: a flood of junk must not flood the log

@@ -1,8 +1,9 @@
 """Versioned policy weights for the edges, within a downlink budget, plus a `latest` queryable.
 
-    pub = WeightsPublisher(transport, run_id, fingerprint, dtype="float16", every=100, budget=1.0)
+    pub = WeightsPublisher(transport, run_id, fingerprint, dtype="float16", every=100, budget=1.0,
+                           delta="quantized", quant_tol=0.02)
     if pub.due(updates, uplink_bytes_per_edge):
-        pub.publish(learner.policy, updates, env_steps, live_edges)
+        pub.publish(learner.policy, updates, env_steps, live_edges, held_versions=[...])
 
 Why a budget: the edge's share of the policy (encoder + RSSM + actor) is megabytes, an episode at
 P=2 is a fraction of one (benchmarks/results/link_budget.json), so sending weights on a fixed clock
@@ -12,18 +13,33 @@ makes the downlink, not the frames, the larger stream. Every edge receives every
     uplink   = chunk bytes stored / edges that sent them
 
 and a publish is due only when at least `every` updates have passed AND the downlink after it would
-stay <= budget x uplink. The first publish is exempt (an edge must leave the random policy). The
-cadence therefore adapts to how much data comes in, and the cost -- the policy lag of the data,
-in learner updates -- is measured by `lag()` and reported in metrics.jsonl.
+stay <= budget x uplink (the next message estimated by the last one). The first publish is exempt
+(an edge must leave the random policy). The cadence therefore adapts to how much data comes in, and
+the cost -- the policy lag of the data, in learner updates -- is measured by `lag()` and reported in
+metrics.jsonl.
+
+A lean downlink (`delta`, cloud.weights_delta): instead of the whole policy, a PolicyDelta against
+a version the edges hold (protocol/README.md, kind 8). The publisher keeps the tensors it published
+for the last versions (at most `history_bytes`): exactly what an edge holding each of them has. A
+broadcast is a delta against the version most live edges hold (`held_versions`, from their
+statistics; without them, the previous version), or a full PolicyWeights when none of it is in
+the history. "lossless": the exact bit-pattern difference of the float16 (float32) tensors;
+"quantized": tensors of 2+ dims move in steps of 2 x quant_tol x rms towards the learner's float32
+values, so an edge's copy stays within quant_tol x rms (+ one ulp) of them; error feedback: each
+version starts from what the edges hold, so the error never accumulates (common/weights.py
+quantized_delta). An edge whose version is not a delta's base asks `weights/latest` with a
+WeightsQuery naming its version: the answer is an exact delta from it while it is in the history,
+else a full snapshot (also on join, after a checksum mismatch, or to a query without payload).
+int8 weights are always full.
 
 Broadcasts use DROP (a hung edge must never stall the learner); a missed version is fetched from
-`weights/latest`, which always answers the newest message. With no live edge nothing is broadcast
-(the queryable serves whoever joins).
+`weights/latest`. With no live edge nothing is broadcast (the queryable serves whoever joins).
 
-With a `signer` (protocol/signing.py; `--secure`) every message is signed, and an edge that holds
-the public key acts only on signed messages whose version is above the last it accepted, restarts
-included. So versions must only go up here too, also when the cloud crashes between checkpoints:
-`version_file` records the newest version published, and a restart continues above it.
+With a `signer` (protocol/signing.py; `--secure`) every message is signed, deltas and replies
+included, and an edge that holds the public key acts only on signed messages whose version is
+above the last it accepted, restarts included. So versions must only go up here too, also when the
+cloud crashes between checkpoints: `version_file` records the newest version published, and a
+restart continues above it.
 """
 from __future__ import annotations
 
@@ -31,50 +47,141 @@ import logging
 import os
 import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
+from typing import NamedTuple
 
+from selfdreamer.common.config.net import WEIGHT_DELTAS
 from selfdreamer.common.fsutil import atomic_write
-from selfdreamer.common.weights import export_policy
-from selfdreamer.protocol import PolicyWeights, encode, keys
+from selfdreamer.common.weights import export_policy, lossless_delta, quantized_delta
+from selfdreamer.protocol import (PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode, encode,
+                                  keys)
+from selfdreamer.protocol.delta import tensor_digest
+from selfdreamer.protocol.messages import DELTA_DTYPES
 
 log = logging.getLogger(__name__)
+
+DELTA_MODES = WEIGHT_DELTAS   # cloud.weights_delta
+REPLY_CACHE = 4               # catch-up deltas kept encoded: edges that missed the same version share one
+
+
+class Held(NamedTuple):
+    """One published version as every edge that holds it has it."""
+    tensors: dict                 # name -> float16/float32 array
+    digest: str                   # protocol.delta.tensor_digest(tensors)
+    updates: int
+    env_steps: int
 
 
 class WeightsPublisher:
     def __init__(self, transport, run_id: str, fingerprint: str, *, dtype: str = "float16",
-                 every: int = 100, budget: float = 1.0, signer=None, version_file: str | None = None):
+                 every: int = 100, budget: float = 1.0, signer=None, version_file: str | None = None,
+                 delta: str = "off", quant_tol: float = 0.0, history_bytes: int = 64 << 20):
         if every < 1:
             raise ValueError(f"cloud.publish_every: must be >= 1, got {every}")
         if budget <= 0:
             raise ValueError(f"cloud.downlink_budget: must be > 0, got {budget}")
+        if delta not in DELTA_MODES:
+            raise ValueError(f"cloud.weights_delta: {delta!r} is not one of {DELTA_MODES}")
+        if delta == "quantized" and not quant_tol > 0:
+            raise ValueError(f"cloud.weights_quant_tol: must be > 0 with weights_delta 'quantized', got {quant_tol}")
         self.transport, self.run_id, self.fingerprint = transport, run_id, fingerprint
         self.dtype, self.every, self.budget = dtype, every, budget
+        self.delta = delta if dtype in DELTA_DTYPES else "off"    # int8 weights are sent whole
+        self.quant_tol, self.history_bytes = float(quant_tol), int(history_bytes)
         self.signer, self.version_file = signer, version_file
         self._floor = _read_version(version_file)   # newest version ever published under this logdir
         self.version = self._floor              # 0: nothing published yet; the first publish is 1
         self.last_updates = -1
-        self.published_bytes = 0                # sum of message sizes (what each edge receives)
+        self.published_bytes = 0                # sum of broadcast sizes (what each edge receives)
         self.latest_bytes = 0                   # bytes served by the latest queryable
         self.publishes = self.latest_queries = self.skipped_budget = 0
-        self.last_size = 0
+        self.full_bytes = self.delta_bytes = 0  # broadcast bytes by kind (published_bytes = their sum)
+        self.full_publishes = self.delta_publishes = 0
+        self.latest_full = self.latest_delta = 0          # latest replies by kind
+        self.latest_full_bytes = self.latest_delta_bytes = 0
+        self.last_size = 0                      # bytes of the last broadcast message
+        self.last_base = 0                      # its base version (0: a full snapshot)
+        self._estimate = 0                      # the next broadcast's size, for due(): the last delta's
         self.last_publish_time = 0.0
         self.encode_s = 0.0
-        self._latest: bytes | None = None
+        self._latest: bytes | None = None       # the encoded full snapshot of `version` (built on demand)
+        self._newest = 0                        # the newest version the queryable may answer
+        self._history: OrderedDict[int, Held] = OrderedDict()    # delta modes: the last versions
+        self._replies: OrderedDict[tuple[int, int], bytes] = OrderedDict()  # (base, version) -> delta
         self._updates_of: OrderedDict[int, int] = OrderedDict()   # version -> learner updates
         self._lock = threading.Lock()
         self._handle = transport.serve(keys.weights_latest(run_id), self._on_latest, queue_size=16)
 
+    @staticmethod
+    def options(cloud_cfg) -> dict:
+        """The keyword arguments of cloud.weights_delta / weights_quant_tol / weights_history_bytes."""
+        return {"delta": cloud_cfg.weights_delta, "quant_tol": cloud_cfg.weights_quant_tol,
+                "history_bytes": cloud_cfg.weights_history_bytes}
+
     # -- the latest queryable ----------------------------------------------------------------
     def _on_latest(self, req) -> None:
+        """No payload: the full snapshot. A WeightsQuery: a delta from its held version when that is
+        in the history, an error `current` when it holds the newest, else the full snapshot."""
+        held = -1
+        if req.payload:
+            try:
+                query = decode(req.payload, expect=WeightsQuery)
+                if query.run_id != self.run_id:
+                    raise ProtocolError("WeightsQuery.run_id", f"{query.run_id!r}, this cloud serves {self.run_id!r}")
+            except ProtocolError as exc:
+                req.reply_error(f"bad weights query: {exc}".encode()[:1024])
+                return
+            held = query.held_version
         with self._lock:
-            data = self._latest
-        if data is None:
+            version = self._newest
+        if version == 0 or (self._latest is None and version not in self._history):
             req.reply_error(b"no weights published yet")
             return
+        if held == version:
+            req.reply_error(f"current: version {version} is the newest".encode())
+            return
+        data = self._delta_reply(held, version) if 0 < held < version else None
+        kind = "delta"
+        if data is None:
+            data, kind = self._full_snapshot(), "full"
         with self._lock:
             self.latest_queries += 1
             self.latest_bytes += len(data)
+            if kind == "full":
+                self.latest_full += 1
+                self.latest_full_bytes += len(data)
+            else:
+                self.latest_delta += 1
+                self.latest_delta_bytes += len(data)
         req.reply(data)
+
+    def _full_snapshot(self) -> bytes:
+        with self._lock:
+            data, version = self._latest, self._newest
+            held = self._history[version] if data is None else None
+        if data is None:                          # delta modes: the newest version as it is held
+            data = self._seal(self._full_message(version, held.updates, held.env_steps, held.tensors))
+            with self._lock:
+                if self._newest == version:
+                    self._latest = data
+        return data
+
+    def _delta_reply(self, base: int, version: int) -> bytes | None:
+        """An exact delta base -> version (both in the history), or None."""
+        with self._lock:
+            cached = self._replies.get((base, version))
+            if cached is not None:
+                return cached
+            if base not in self._history or version not in self._history:
+                return None
+            held, new = self._history[base], self._history[version]
+        data = self._seal(self._delta_message(version, base, new.updates, new.env_steps, new.digest,
+                                              lossless_delta(held.tensors, new.tensors)))
+        with self._lock:
+            self._replies[(base, version)] = data
+            while len(self._replies) > REPLY_CACHE:
+                self._replies.popitem(last=False)
+        return data
 
     # -- cadence -----------------------------------------------------------------------------
     def downlink_per_edge(self, edges: int) -> float:
@@ -85,37 +192,98 @@ class WeightsPublisher:
             return True
         if updates - self.last_updates < self.every:
             return False
-        if self.downlink_per_edge(edges) + self.last_size > self.budget * uplink_per_edge:
+        if self.downlink_per_edge(edges) + (self._estimate or self.last_size) > self.budget * uplink_per_edge:
             self.skipped_budget += 1
             return False
         return True
 
-    def publish(self, policy, updates: int, env_steps: int, live_edges: int = 1) -> int:
-        """Export, encode, broadcast (if anyone listens) and keep as `latest`. Returns the size."""
+    def publish(self, policy, updates: int, env_steps: int, live_edges: int = 1, held_versions=None) -> int:
+        """Export, encode, broadcast (if anyone listens) and keep for `latest`. Returns the size.
+        `held_versions`: the versions the live edges hold (their statistics' weights_held_version),
+        which picks a delta's base; None: the previous version."""
         t0 = time.perf_counter()
-        tensors = export_policy(policy, self.dtype)
-        msg = PolicyWeights(run_id=self.run_id, version=self.version + 1, fingerprint=self.fingerprint,
-                            dtype=self.dtype, updates=int(updates), env_steps=int(env_steps), tensors=tensors)
-        data = encode(msg)
-        if self.signer is not None:
-            data = self.signer.sign(data)
+        version, updates, env_steps = self.version + 1, int(updates), int(env_steps)
+        state = digest = None
+        if self.delta == "off":
+            data, base = self._seal(self._full_message(version, updates, env_steps, export_policy(policy, self.dtype))), 0
+        else:
+            state, chain = self._next_state(policy)
+            digest = tensor_digest(state)
+            base = self._broadcast_base(held_versions)
+            if base == 0:
+                data = self._seal(self._full_message(version, updates, env_steps, state))
+            else:
+                entries = chain if chain is not None and base == self.version else \
+                    lossless_delta(self._history[base].tensors, state)
+                data = self._seal(self._delta_message(version, base, updates, env_steps, digest, entries))
         self.encode_s += time.perf_counter() - t0
         if self.version_file:
-            _write_version(self.version_file, msg.version)   # before anyone can have seen it
+            _write_version(self.version_file, version)   # before anyone can have seen it
         with self._lock:
-            self.version = msg.version
-            self._latest = data
-            self._updates_of[msg.version] = int(updates)
+            self.version = self._newest = version
+            self._latest = data if base == 0 else None
+            if state is not None:
+                self._history[version] = Held(state, digest, updates, env_steps)
+                self._trim_history()
+            self._updates_of[version] = updates
             while len(self._updates_of) > 10_000:
                 self._updates_of.popitem(last=False)
-        self.last_updates, self.last_size = int(updates), len(data)
+        self.last_updates, self.last_size, self.last_base = updates, len(data), base
+        if base:
+            self._estimate = len(data)
         self.last_publish_time = time.time()
         if live_edges > 0:
             self.transport.put(keys.weights(self.run_id), data)      # DROP: latest wins
             self.published_bytes += len(data)
+            if base:
+                self.delta_bytes += len(data)
+                self.delta_publishes += 1
+            else:
+                self.full_bytes += len(data)
+                self.full_publishes += 1
         self.publishes += 1
-        log.info("published weights v%d (%d bytes %s) at update %d", msg.version, len(data), self.dtype, updates)
+        log.info("published weights v%d (%d bytes %s, %s) at update %d", version, len(data), self.dtype,
+                 f"delta from v{base}" if base else "full", updates)
         return len(data)
+
+    # -- building messages ---------------------------------------------------------------------
+    def _next_state(self, policy) -> tuple[dict, dict | None]:
+        """(the tensors an edge will hold at the next version, the quantized entries from the
+        current version that make them, or None)."""
+        prev = self._history.get(self.version)
+        if self.delta == "lossless" or prev is None:
+            return export_policy(policy, self.dtype), None
+        entries, state = quantized_delta(prev.tensors, export_policy(policy, "float32"), self.quant_tol)
+        return state, entries
+
+    def _broadcast_base(self, held_versions) -> int:
+        """The version most live edges hold, if the history has it (ties: the newest); without
+        reports, the current version; 0 when no base is shared (a full snapshot)."""
+        if self.version not in self._history:
+            return 0
+        held = [int(v) for v in (held_versions or ()) if v == v and abs(v) < 2 ** 62]   # no NaN
+        if not held:
+            return self.version
+        counts = Counter(v for v in held if v in self._history)
+        return max(counts, key=lambda v: (counts[v], v)) if counts else 0
+
+    def _trim_history(self) -> None:
+        sizes = {v: sum(a.nbytes for a in held.tensors.values()) for v, held in self._history.items()}
+        while len(self._history) > 1 and sum(sizes.values()) > self.history_bytes:
+            oldest, _ = self._history.popitem(last=False)
+            del sizes[oldest]
+
+    def _full_message(self, version, updates, env_steps, tensors) -> PolicyWeights:
+        return PolicyWeights(run_id=self.run_id, version=version, fingerprint=self.fingerprint, dtype=self.dtype,
+                             updates=updates, env_steps=env_steps, tensors=tensors)
+
+    def _delta_message(self, version, base, updates, env_steps, digest, entries) -> PolicyDelta:
+        return PolicyDelta(run_id=self.run_id, version=version, base_version=base, fingerprint=self.fingerprint,
+                           dtype=self.dtype, updates=updates, env_steps=env_steps, checksum=digest, tensors=entries)
+
+    def _seal(self, msg) -> bytes:
+        data = encode(msg)
+        return self.signer.sign(data) if self.signer is not None else data
 
     # -- staleness ------------------------------------------------------------------------------
     def updates_of(self, version: int) -> int | None:
@@ -128,26 +296,42 @@ class WeightsPublisher:
         return None if base is None else updates_now - base
 
     def stats(self, edges: int) -> dict[str, float]:
-        return {"policy_version": float(self.version), "weights_publishes": float(self.publishes),
-                "weights_bytes": float(self.last_size), "downlink_bytes_per_edge": self.downlink_per_edge(edges),
-                "weights_published_bytes": float(self.published_bytes), "weights_latest_bytes": float(self.latest_bytes),
-                "weights_latest_queries": float(self.latest_queries),
-                "weights_skipped_budget": float(self.skipped_budget)}
+        out = {"policy_version": float(self.version), "weights_publishes": float(self.publishes),
+               "weights_bytes": float(self.last_size), "downlink_bytes_per_edge": self.downlink_per_edge(edges),
+               "weights_published_bytes": float(self.published_bytes), "weights_latest_bytes": float(self.latest_bytes),
+               "weights_latest_queries": float(self.latest_queries),
+               "weights_skipped_budget": float(self.skipped_budget)}
+        if self.delta != "off":               # (only then: metrics.jsonl documents every key it writes)
+            with self._lock:
+                versions = len(self._history)
+            out.update({"weights_full_bytes": float(self.full_bytes), "weights_delta_bytes": float(self.delta_bytes),
+                        "weights_full_publishes": float(self.full_publishes),
+                        "weights_delta_publishes": float(self.delta_publishes),
+                        "weights_latest_full": float(self.latest_full),
+                        "weights_latest_delta": float(self.latest_delta),
+                        "weights_latest_full_bytes": float(self.latest_full_bytes),
+                        "weights_latest_delta_bytes": float(self.latest_delta_bytes),
+                        "weights_history_versions": float(versions)})
+        return out
+
+    _COUNTERS = ("published_bytes", "latest_bytes", "publishes", "last_size", "full_bytes", "delta_bytes",
+                 "full_publishes", "delta_publishes", "latest_full", "latest_delta", "latest_full_bytes",
+                 "latest_delta_bytes", "latest_queries", "skipped_budget")
 
     def state_dict(self) -> dict:
         with self._lock:
             return {"version": self.version, "last_updates": self.last_updates,
-                    "published_bytes": self.published_bytes, "latest_bytes": self.latest_bytes,
-                    "publishes": self.publishes, "last_size": self.last_size,
+                    **{k: getattr(self, k) for k in self._COUNTERS},
                     "updates_of": dict(self._updates_of)}
 
     def load_state_dict(self, state: dict) -> None:
+        """The history is not restored: after a restart, edges get one full snapshot first."""
         with self._lock:
             # a crash after the checkpoint may have published newer versions: never go back below them
             self.version = max(int(state["version"]), self._floor)
             self.last_updates = int(state["last_updates"])
-            self.published_bytes, self.latest_bytes = int(state["published_bytes"]), int(state["latest_bytes"])
-            self.publishes, self.last_size = int(state["publishes"]), int(state["last_size"])
+            for k in self._COUNTERS:                  # older checkpoints lack the newer counters
+                setattr(self, k, int(state.get(k, getattr(self, k))))
             self._updates_of = OrderedDict((int(k), int(v)) for k, v in state["updates_of"].items())
 
     def close(self) -> None:

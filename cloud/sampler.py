@@ -1,6 +1,6 @@
 """Training batches prepared in the learner's own process (`--workers 0`, or cloud.batch_workers 0).
 
-    source = LocalBatches(store, batch, length, depth, seed, capacity)
+    source = LocalBatches(store, batch, length, depth, seed, memory=ReplayMemory.of(cfg))
     batch = source.get(timeout)        # None if none is ready yet
     source.counters()                  # the replay's counters
     source.close()
@@ -20,16 +20,18 @@ import time
 
 import numpy as np
 
-from .replay import Replay
+from .replay import Replay, ReplayMemory
 
 log = logging.getLogger(__name__)
 
 
 class LocalBatches:
-    def __init__(self, store, batch: int, length: int, depth: int, seed: int, capacity: int = 0):
+    def __init__(self, store, batch: int, length: int, depth: int, seed: int,
+                 capacity: int | str | None = None, compressed: bool | None = None,
+                 memory: ReplayMemory | None = None):
         self.store, self.batch, self.length = store, batch, length
         t0 = time.monotonic()
-        self.replay = Replay(store, capacity=capacity)
+        self.replay = Replay(store, capacity=capacity, compressed=compressed, memory=memory)
         log.info("replay rebuilt from the store: %s in %.1fs", self.replay.counters(), time.monotonic() - t0)
         self.rng = np.random.default_rng(seed)
         self._queue: queue.Queue = queue.Queue(max(1, depth))

@@ -18,6 +18,14 @@ Threads and processes:
 On start the replay is rebuilt from the store on disk and, if `<logdir>/checkpoint.pt` exists,
 the learner, limiter, publisher and counters resume from it, and the restored policy is published
 at once so edges continue with it.
+
+A full disk never ends this process. `cloud.min_free_bytes` keeps room on the logdir's filesystem
+(auto: the newest checkpoint's size, an estimate from the model before the first, plus
+STORAGE_MARGIN): below it ingest answers `busy: storage full` (the edges keep their chunks and
+retry) while training, publishing, metrics and checkpoints go on, and ingest resumes by itself
+once there is room. A checkpoint, a weights-version record or a metrics line that fails anyway
+(OSError) is logged naming its path and counted (checkpoint_failures, weights_publish_failures,
+metrics_write_failures), the previous checkpoints stay intact, and it is tried again later.
 """
 from __future__ import annotations
 
@@ -30,24 +38,29 @@ import time
 import numpy as np
 import torch
 
-from selfdreamer.common.config.net import train_ratio
-from selfdreamer.common.metrics import MetricsLogger
+from selfdreamer.common.config.net import AUTO, parse_min_free_bytes, train_ratio
+from selfdreamer.common.metrics import LogLimiter, MetricsLogger
+from selfdreamer.common.units import human_bytes
 from selfdreamer.common.weights import fingerprint
 from selfdreamer.protocol import CloudStats, EdgeStats, ProtocolError, decode, encode, keys
 
 from .agent import Learner
-from .checkpoint import checkpoint_path, load_run, rng_state, save_run, set_rng_state
+from .checkpoint import checkpoint_bytes, checkpoint_path, load_run, rng_state, save_run, set_rng_state
 from .evaluation import EvalTracker
 from .ingest import IngestService, Rules
 from .limiter import RateLimiter
 from .progress import CloudProgress
 from .publisher import WeightsPublisher
 from .batchworkers import BatchWorkers
+from .replay import ReplayMemory
 from .sampler import LocalBatches
-from .store import ChunkStore
+from .store import ChunkStore, FreeSpace
 from .workers import WorkerPool
 
 log = logging.getLogger(__name__)
+
+STORAGE_MARGIN = 64 << 20     # auto cloud.min_free_bytes: room for metrics, TensorBoard and chunks in flight
+RETRY_S = 5.0                 # a publish whose version record could not be written waits this long
 
 # metrics.jsonl: one JSON object per line. Every record has `time` (UNIX s) and `kind`.
 # kind "stats" (every cloud.stats_every_s) carries the fields below, plus `loss/<name>` for each value
@@ -70,6 +83,20 @@ METRICS_FIELDS = {
     "ingest_busy_edge_in_flight": "'busy' answers: the edge had cloud.edge_max_in_flight unanswered "
                                   "(or the edge table was all busy)",
     "ingest_busy_edge_rate": "'busy' answers: the edge was over cloud.edge_bytes_per_s (burst spent)",
+    "ingest_busy_storage": "'busy: storage full' / 'busy: I/O error' answers: below cloud.min_free_bytes, "
+                           "or a store write failed (the edge keeps the chunk and retries)",
+    "ingest_store_errors": "store writes that failed with an OSError (ENOSPC, EDQUOT, EIO, ...; logged with the path)",
+    "ingest_errors": "ingest queries a worker failed on (a bug; logged, answered 'busy: internal error')",
+    "storage_full": "1 while ingest refuses chunks for want of disk space (below cloud.min_free_bytes "
+                    "or after a failed write), else 0",
+    "storage_free_bytes": "free bytes on the filesystem of the logdir and store (the least of them)",
+    "storage_min_free_bytes": "the watermark in force (cloud.min_free_bytes; auto: the newest checkpoint "
+                              "+ 64 MiB; 0: none)",
+    "metrics_write_failures": "metrics.jsonl records that could not be written (OSError; logged with the path)",
+    "checkpoint_failures": "checkpoints that could not be written (OSError; logged with the path, retried "
+                           "at the next checkpoint time, the previous ones kept)",
+    "weights_publish_failures": "weight publishes put off because <logdir>/weights-version could not be "
+                                "written (retried after 5 s)",
     "ingest_edges_tracked": "edges the per-edge limits track now (at most cloud.edge_table_size)",
     "ingest_pending": "ingest queries waiting for a worker now",
     "bytes_received": "payload bytes of every ingest query (rejected and retried ones included)",
@@ -141,9 +168,16 @@ class CloudServer:
         self.action_repeat = cfg.env.action_repeat
         self.store_root = os.path.join(logdir, "store")
         self.store = ChunkStore(self.store_root)
+        self.min_free = parse_min_free_bytes(cfg.cloud.min_free_bytes)
+        self.space = FreeSpace((logdir, self.store_root), min_free=self._watermark())
+        self.checkpoint_failures = 0
+        self.publish_failures = 0
+        self._publish_after = 0.0
+        self._io_errors = LogLimiter(log, every_s=30.0)
         self.batches = self._batch_source(cfg, workers)
         rules = Rules.of(cfg, self.run_id)
-        self.pool = WorkerPool(workers, self.store_root, rules, queue_size=cfg.cloud.ingest_queue)
+        self.pool = WorkerPool(workers, self.store_root, rules, queue_size=cfg.cloud.ingest_queue,
+                               space=self.space)
         self.limiter = RateLimiter(train_ratio(cfg), prefill=cfg.train.prefill // self.action_repeat,
                                    pretrain=cfg.train.pretrain)
         self.metrics = MetricsLogger(logdir)
@@ -172,7 +206,7 @@ class CloudServer:
                                     edge_max_in_flight=cfg.cloud.edge_max_in_flight,
                                     edge_bytes_per_s=cfg.cloud.edge_bytes_per_s,
                                     edge_burst_bytes=cfg.cloud.edge_burst_bytes,
-                                    edge_table_size=cfg.cloud.edge_table_size)
+                                    edge_table_size=cfg.cloud.edge_table_size, space=self.space)
         transport.watch_alive(keys.alive_all(self.run_id), self._on_alive)
         transport.subscribe(keys.edge_stats_all(self.run_id), self._on_edge_stats, queue_size=256)
         transport.subscribe(keys.eval_result_all(self.run_id), self.eval.on_result, queue_size=64)
@@ -183,14 +217,25 @@ class CloudServer:
         args = (cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, cfg.train.seed)
         if workers > 0 and cfg.cloud.batch_workers > 0:
             source = BatchWorkers(cfg.cloud.batch_workers, self.store_root, *args,
-                                  capacity=cfg.train.replay_capacity)
+                                  memory=ReplayMemory.of(cfg, copies=cfg.cloud.batch_workers))
             end = time.monotonic() + 600            # the restored counters must be known before resuming
             while not source.synced() and time.monotonic() < end and not self.stop.is_set():
                 time.sleep(0.05)
             log.info("replay rebuilt from %s in %d batch worker(s): %s", self.store_root,
                      cfg.cloud.batch_workers, source.counters())
             return source
-        return LocalBatches(self.store, *args, capacity=cfg.train.replay_capacity)
+        return LocalBatches(self.store, *args, memory=ReplayMemory.of(cfg))
+
+    # -- disk space ----------------------------------------------------------------------------
+    def _watermark(self) -> int:
+        """cloud.min_free_bytes in bytes: auto = the next checkpoint's size + STORAGE_MARGIN."""
+        if self.min_free != AUTO:
+            return self.min_free
+        size = checkpoint_bytes(self.logdir)
+        if size == 0:
+            learner = getattr(self, "learner", None)            # None before the first batch
+            size = checkpoint_estimate(learner) if learner is not None else config_checkpoint_estimate(self.cfg)
+        return size + STORAGE_MARGIN
 
     # -- counters ------------------------------------------------------------------------------
     def policy_steps(self) -> int:
@@ -263,6 +308,8 @@ class CloudServer:
                                           version_file=os.path.join(self.logdir, "weights-version"))
         log.info("learner built: algo %s, action_dim %d, device %s, fingerprint %s",
                  self.cfg.agent.algo, action_dim, self.device, fp)
+        if self.min_free == AUTO:
+            self.space.min_free = self._watermark()          # the learner's own size, until a checkpoint says
 
     def _restore(self) -> None:
         path = checkpoint_path(self.logdir)
@@ -281,7 +328,7 @@ class CloudServer:
         self._last_ckpt_updates = self.learner.updates
         log.info("resumed from %s: %d updates, policy v%d, %d policy steps in the replay",
                  path, self.learner.updates, self.publisher.version, self.policy_steps())
-        self.publisher.publish(self.learner.policy, self.learner.updates, self.env_steps(), live_edges=1)
+        self._publish(live_edges=1)
 
     def checkpoint(self) -> None:
         if self.learner is None:
@@ -294,8 +341,19 @@ class CloudServer:
                 "policy_version": self.publisher.version, "eval_request": self.eval.request_id,
                 "next_eval": self.next_eval, "run_id": self.run_id, "time": time.time(),
                 "edges_seen": sorted(self.edges_seen)}
-        save_run(self.logdir, state, meta, keep=self.cfg.cloud.keep_checkpoints)
+        path = checkpoint_path(self.logdir)
         self._last_ckpt_updates, self._last_ckpt_time = self.learner.updates, time.monotonic()
+        try:
+            save_run(self.logdir, state, meta, keep=self.cfg.cloud.keep_checkpoints)
+        except OSError as exc:           # a full disk: the run goes on, the earlier checkpoints are intact
+            self.checkpoint_failures += 1
+            free = human_bytes(self.space.free_bytes) if self.space.free_bytes >= 0 else "unknown"
+            log.error("checkpoint at update %d not written to %s: %s (%s free; %d failed so far); training "
+                      "and publishing go on, the previous checkpoints are kept, and it is tried again at the "
+                      "next checkpoint time", self.learner.updates, path, exc, free, self.checkpoint_failures)
+            return
+        if self.min_free == AUTO:
+            self.space.min_free = self._watermark()
         log.info("checkpoint at update %d (%.2fs)", self.learner.updates, time.perf_counter() - t0)
 
     def _train_once(self) -> bool:
@@ -322,7 +380,21 @@ class CloudServer:
         try:
             self.store.refresh()
         except OSError as exc:
-            log.warning("chunk store index not refreshed: %s", exc)
+            self._io_errors.warning(("refresh", exc.errno), "chunk store %s: index not refreshed: %s",
+                                    self.store_root, exc)
+
+    def _publish(self, live_edges: int) -> None:
+        """Publish the learner's policy; a weights-version record that cannot be written (a full
+        disk) puts it off for RETRY_S (publishing unrecorded could reuse a version after a restart)."""
+        try:
+            self.publisher.publish(self.learner.policy, self.updates, self.env_steps(), live_edges=live_edges)
+        except OSError as exc:
+            self.publish_failures += 1
+            self._publish_after = time.monotonic() + RETRY_S
+            self._io_errors.error(("publish", exc.errno), "weights v%d not published: its version record %s "
+                                  "could not be written: %s (%d put off so far); trying again in %.0fs",
+                                  self.publisher.version + 1, self.publisher.version_file, exc,
+                                  self.publish_failures, RETRY_S)
 
     def _maybe_publish(self) -> None:
         if self.learner is None or self.updates < self.cfg.train.pretrain:
@@ -330,8 +402,8 @@ class CloudServer:
         with self._lock:
             edges, seen = len(self.edges), max(1, len(self.edges_seen))
         uplink = self.store.counters()["bytes"] / seen         # all chunks ever stored, like the downlink total
-        if self.publisher.due(self.updates, uplink, seen):
-            self.publisher.publish(self.learner.policy, self.updates, self.env_steps(), live_edges=edges)
+        if time.monotonic() >= self._publish_after and self.publisher.due(self.updates, uplink, seen):
+            self._publish(live_edges=edges)
 
     def _maybe_checkpoint(self) -> None:
         if self.learner is None or self.learner.updates == self._last_ckpt_updates:
@@ -385,6 +457,13 @@ class CloudServer:
                "ingest_busy": ing["ingest_busy"], "ingest_pending": ing["ingest_pending"],
                "ingest_busy_edge_in_flight": ing["ingest_busy_edge_in_flight"],
                "ingest_busy_edge_rate": ing["ingest_busy_edge_rate"],
+               "ingest_busy_storage": ing["ingest_busy_storage"], "ingest_store_errors": ing["ingest_store_errors"],
+               "ingest_errors": ing["ingest_errors"],
+               "storage_full": float(self.space.full()), "storage_free_bytes": float(self.space.free_bytes),
+               "storage_min_free_bytes": float(self.space.min_free),
+               "metrics_write_failures": float(self.metrics.write_failures),
+               "checkpoint_failures": float(self.checkpoint_failures),
+               "weights_publish_failures": float(self.publish_failures),
                "ingest_edges_tracked": ing["ingest_edges_tracked"],
                "bytes_received": ing["bytes_received"], "bytes_stored": ing["bytes_stored"],
                "uplink_bytes_per_edge": store["bytes"] / seen,
@@ -469,3 +548,22 @@ class CloudServer:
         if self.publisher is not None:
             self.publisher.close()
         self.metrics.close()
+
+
+def checkpoint_estimate(learner) -> int:
+    """Bytes a checkpoint of `learner` takes: every tensor of its modules, Adam's two moments per
+    trained parameter (there from the first update on), and 1 MiB for the rest (RNG, counters)."""
+    tensors = sum(t.numel() * t.element_size() for m in learner.modules.values()
+                  for t in m.state_dict().values() if isinstance(t, torch.Tensor))
+    trained = sum(p.numel() * p.element_size()
+                  for p in (*learner.model_params, *learner.actor_params, *learner.critic_params))
+    return tensors + 2 * trained + (1 << 20)
+
+
+def config_checkpoint_estimate(cfg) -> int:
+    """checkpoint_estimate of the learner `cfg` describes, before any chunk says its action size:
+    built on the meta device (shapes only, no memory), with the widest action the wire allows."""
+    from selfdreamer.protocol.messages import MAX_ACTION_DIM
+    with torch.device("meta"):
+        learner = Learner.of(cfg, MAX_ACTION_DIM, device="meta")
+    return checkpoint_estimate(learner)

@@ -16,20 +16,32 @@ Layout under `root`:
 Why hard links: linking a fully written, fsynced tmp file to the deterministic name `chunks/<key>`
 both commits it atomically and deduplicates race-free across processes (link fails with EEXIST when
 another worker got there first), with no extra bytes on disk for the order entry.
+
+A full disk: `put` raises StoreError (an OSError, errno kept: ENOSPC, EDQUOT, EIO) naming the
+chunk and the path, and leaves nothing half-done, so the caller can answer "busy" and the edge
+retry. `FreeSpace` watches the free bytes of the store's filesystem against cloud.min_free_bytes,
+so that ingest refuses (busy) before writes start failing. Repeated identical warnings (a bad
+file seen on every refresh, a counter that cannot be written) are logged once, then at most
+every 30 s with a count.
 """
 from __future__ import annotations
 
 import contextlib
 import fcntl
 import logging
+import math
+import multiprocessing
 import os
 import re
 import threading
+import time
 import uuid
 from dataclasses import dataclass
 from typing import Iterator
 
 from selfdreamer.common.fsutil import fsync_dir
+from selfdreamer.common.metrics import LogLimiter
+from selfdreamer.common.units import human_bytes
 from selfdreamer.protocol import EpisodeChunk, ProtocolError, decode, encode
 
 log = logging.getLogger(__name__)
@@ -93,6 +105,20 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+class StoreError(OSError):
+    """A chunk that could not be written: `errno` as the OS said (ENOSPC, EDQUOT, EIO, ...),
+    `filename` the path that failed, the message naming the chunk."""
+
+
+def _failed(exc: OSError, key: str, path: str) -> StoreError:
+    if isinstance(exc, StoreError):
+        return exc
+    if exc.filename2 is not None:                 # a link: both ends
+        return StoreError(exc.errno, f"cannot store chunk {key}: {exc.strerror or exc}", exc.filename, None,
+                          exc.filename2)
+    return StoreError(exc.errno, f"cannot store chunk {key}: {exc.strerror or exc}", exc.filename or path)
+
+
 class ChunkStore:
     """Durable, deduplicated, append-only store of EpisodeChunks; safe for concurrent processes.
 
@@ -115,6 +141,7 @@ class ChunkStore:
         self._episodes: dict[str, int] = {}       # episode_id -> chunks stored
         self._bytes = 0
         self.quarantined = 0
+        self.errors = LogLimiter(log, every_s=30.0)   # the same trouble on every refresh: one line, then a count
         self._remove_dead_tmp()
         self.refresh(repair=True)
         if verify:
@@ -123,7 +150,11 @@ class ChunkStore:
 
     # ----------------------------------------------------------------------------------- writing
     def put(self, chunk: EpisodeChunk, raw: bytes | None = None) -> str:
-        """Store `raw` (the encoded bytes as received; encoded here when None) durably, once."""
+        """Store `raw` (the encoded bytes as received; encoded here when None) durably, once.
+
+        A failed write (ENOSPC, EDQUOT, EIO, ...) raises OSError (errno kept) naming the chunk and
+        the path, and leaves nothing behind: no temporary file, and no chunk file without its order
+        entry (that link is undone), so a retry stores it afresh."""
         key = chunk_key(chunk.episode_id, chunk.chunk_index)
         if raw is None:
             raw = encode(chunk)
@@ -132,8 +163,8 @@ class ChunkStore:
         final = os.path.join(self._chunks, key + ".chunk")
         if key in self._index:
             return "duplicate"
-        if os.path.exists(final):
-            return self._duplicate()
+        if os.path.exists(final) and self._committed(final):
+            return self._duplicate(key)
         tmp = os.path.join(self._tmp, f"{os.getpid()}-{uuid.uuid4().hex}.tmp")
         try:
             with open(tmp, "wb") as fh:
@@ -143,27 +174,55 @@ class ChunkStore:
         except OSError as exc:              # a full disk (ENOSPC), EIO: leave no partial file behind
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
-            raise OSError(exc.errno, f"cannot store chunk {key}: {exc.strerror}", tmp) from None
+            raise _failed(exc, key, tmp) from None
         try:
             with self._mutex, self._flock():
                 try:
                     os.link(tmp, final)               # the commit point, and the dedupe
                 except FileExistsError:
-                    return self._duplicate()
-                seq = self._claim_seq(tmp, key, bool(chunk.eval))
+                    return self._duplicate(key)
+                try:
+                    seq = self._claim_seq(tmp, key, bool(chunk.eval))
+                except OSError:
+                    self._undo_link(final)
+                    raise
+        except OSError as exc:
+            raise _failed(exc, key, final) from None
         finally:
-            os.unlink(tmp)
-        fsync_dir(self._chunks)                      # durable before the caller acknowledges
-        fsync_dir(self._order)
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        try:
+            fsync_dir(self._chunks)                  # durable before the caller acknowledges
+            fsync_dir(self._order)
+        except OSError as exc:                       # committed, not known durable: a retry answers duplicate
+            raise _failed(exc, key, self._chunks) from None
         with self._mutex:
             self._remember(Entry(seq, chunk.episode_id, chunk.chunk_index, bool(chunk.eval), len(raw),
                                  final))
         return "stored"
 
-    def _duplicate(self) -> str:
+    def _committed(self, final: str) -> bool:
+        """Whether `final` is there once no writer is between its two links (a writer whose order
+        link fails removes its chunk link again, under the same lock)."""
+        with self._flock():
+            return os.path.exists(final)
+
+    def _undo_link(self, final: str) -> None:
+        try:
+            os.unlink(final)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:               # it stays without an order entry: repaired on the next open
+            self.errors.error(("undo", exc.errno), "chunk store %s: cannot remove %s after its order "
+                              "entry failed: %s", self.root, final, exc)
+
+    def _duplicate(self, key: str) -> str:
         # Another process may have linked the file but not yet synced the directory: sync it, so
         # a "duplicate" acknowledgement never runs ahead of the first writer's durability.
-        fsync_dir(self._chunks)
+        try:
+            fsync_dir(self._chunks)
+        except OSError as exc:
+            raise _failed(exc, key, self._chunks) from None
         return "duplicate"
 
     def _claim_seq(self, src: str, key: str, is_eval: bool) -> int:
@@ -187,11 +246,20 @@ class ChunkStore:
             return self._max_seq() + 1
 
     def _write_counter(self, value: int) -> None:
-        # Not fsynced: after a crash a stale counter only costs a few EEXIST retries.
+        # Not fsynced: after a crash a stale counter only costs a few EEXIST retries. For the same
+        # reason a counter that cannot be written (a full disk) does not fail the chunk: it is
+        # committed already, with its order entry.
         tmp = self._seq_path + f".{os.getpid()}"
-        with open(tmp, "w") as fh:
-            fh.write(str(value))
-        os.replace(tmp, self._seq_path)
+        try:
+            with open(tmp, "w") as fh:
+                fh.write(str(value))
+            os.replace(tmp, self._seq_path)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            self.errors.warning(("seq", exc.errno), "chunk store %s: sequence counter %s not updated: %s "
+                                "(harmless: the next chunks skip the numbers taken)", self.root,
+                                self._seq_path, exc)
 
     def _max_seq(self) -> int:
         best = -1
@@ -241,20 +309,26 @@ class ChunkStore:
             for name in os.listdir(self._order):
                 m = _ORDER_RE.match(name)
                 if not m:
-                    log.warning("chunk store %s: ignoring unexpected file order/%s", self.root, name)
+                    self.errors.warning(("order", name), "chunk store %s: ignoring unexpected file order/%s",
+                                        self.root, name)
                     continue
                 seq, flag, key = int(m.group(1)), m.group(2), m.group(3)
                 if key not in committed or key in ordered:
                     if repair:
                         log.warning("chunk store %s: removing stale order entry %s", self.root, name)
-                        os.unlink(os.path.join(self._order, name))
+                        with contextlib.suppress(FileNotFoundError):
+                            os.unlink(os.path.join(self._order, name))
                     continue
                 ordered[key] = (seq, flag == "e")
             if repair:
                 missing = sorted(committed - set(ordered),
                                  key=lambda k: os.stat(os.path.join(self._chunks, k + ".chunk")).st_mtime_ns)
                 for key in missing:
-                    ordered[key] = self._repair_order(key)
+                    try:
+                        ordered[key] = self._repair_order(key)
+                    except OSError as exc:            # a full disk: it gets its entry on a later open
+                        self.errors.warning(("repair", exc.errno), "chunk store %s: chunk %s not given its "
+                                            "order entry: %s", self.root, key, exc)
             new = []
             for key, (seq, is_eval) in ordered.items():
                 if key in self._index:
@@ -264,7 +338,7 @@ class ChunkStore:
                     size = os.stat(path).st_size
                     episode_id, chunk_index = parse_key(key)
                 except (OSError, ValueError) as err:
-                    log.warning("chunk store %s: ignoring %s (%s)", self.root, path, err)
+                    self.errors.warning(("ignore", path), "chunk store %s: ignoring %s (%s)", self.root, path, err)
                     continue
                 new.append(Entry(seq, episode_id, chunk_index, is_eval, size, path))
             new.sort(key=lambda e: e.seq)
@@ -354,3 +428,123 @@ class ChunkStore:
             return {"chunks": len(self._index), "episodes": len(self._episodes), "bytes": self._bytes,
                     "eval_chunks": sum(e.eval for e in self._index.values()),
                     "quarantined": self.quarantined}
+
+
+# ----------------------------------------------------------------------------------- free space
+FLOOR_S = 10.0        # after a write failed for want of space, refuse for at least this long
+
+
+class FreeSpace:
+    """Free bytes on the filesystems that hold `paths` (the least of them), against a watermark.
+
+        space = FreeSpace([logdir, store_root], min_free=1 << 30)
+        space.full()         # True while below the watermark; os.statvfs at most every `every_s` s
+        space.free_bytes     # as last measured (-1 before the first measurement)
+        space.min_free = n   # the watermark (0: none), shared with the copies in worker processes
+        space.note_full()    # a write just failed with ENOSPC/EDQUOT: full, whatever the watermark
+
+    Once full it stays full until the free bytes reach the watermark plus a hysteresis (1/16 of
+    the watermark, at least 1 MiB), so a disk that hovers at the watermark does not flap; after
+    `note_full` the watermark is at least the free bytes seen at that failure, for FLOOR_S seconds
+    or until they grew by the hysteresis (a quota, EDQUOT, is not in statvfs: writing is tried again after
+    FLOOR_S, and fails again if nothing changed). The instance that was built
+    logs each change (a WARNING naming the paths and the numbers); copies pickled into worker
+    processes read the same watermark (a shared value) and keep quiet.
+    """
+
+    def __init__(self, paths, min_free: int = 0, every_s: float = 0.5, clock=time.monotonic):
+        self.paths = tuple(dict.fromkeys(os.fspath(p) for p in paths))
+        if not self.paths:
+            raise ValueError("FreeSpace: no path to watch")
+        self._limit = multiprocessing.RawValue("q", max(0, int(min_free)))
+        self.every_s, self.clock = float(every_s), clock
+        self._setup(announce=True)
+
+    def _setup(self, announce: bool) -> None:
+        self._announce = announce
+        self._lock = threading.Lock()
+        self._checked = -math.inf
+        self.free_bytes = -1
+        self._full = False
+        self._floor = -1                  # free bytes when a write last failed (ENOSPC); -1: none
+        self._floor_until = -math.inf     # ... remembered until then (FLOOR_S after the failure)
+        self._errors = LogLimiter(log, every_s=60.0)
+
+    def __getstate__(self) -> dict:
+        return {"paths": self.paths, "_limit": self._limit, "every_s": self.every_s, "clock": self.clock}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._setup(announce=False)
+
+    @property
+    def min_free(self) -> int:
+        return int(self._limit.value)
+
+    @min_free.setter
+    def min_free(self, value: int) -> None:
+        self._limit.value = max(0, int(value))
+
+    def _measure(self) -> int | None:
+        free = None
+        for path in self.paths:
+            try:
+                st = os.statvfs(path)
+            except OSError as exc:
+                self._errors.warning(("statvfs", path, exc.errno), "free space of %s unknown: %s", path, exc)
+                continue
+            here = st.f_bavail * st.f_frsize
+            free = here if free is None else min(free, here)
+        return free
+
+    def full(self) -> bool:
+        now = self.clock()
+        with self._lock:
+            if now - self._checked < self.every_s:
+                return self._full
+            self._checked = now
+        return self._update(self._measure(), failed=False)
+
+    def note_full(self) -> None:
+        with self._lock:
+            self._checked = self.clock()
+        self._update(self._measure(), failed=True)
+
+    def _update(self, free: int | None, failed: bool) -> bool:
+        now = self.clock()
+        with self._lock:
+            was = self._full
+            if self._floor >= 0 and now >= self._floor_until and not failed:
+                self._floor = -1          # a quota is not in statvfs: try writing again now and then
+            if free is None:              # unknown: keep the last verdict (a failed write still counts)
+                self._full = self._full or failed
+                free = self.free_bytes
+            else:
+                self.free_bytes = free
+                if failed:
+                    self._floor = max(self._floor, free)
+                    self._floor_until = now + FLOOR_S
+                need = max(self.min_free, self._floor + 1 if self._floor >= 0 else 0)
+                if need <= 0:
+                    self._full = False
+                elif was and not failed:
+                    self._full = free < need + max(1 << 20, self.min_free // 16)
+                else:
+                    self._full = failed or free < need
+                if not self._full:
+                    self._floor = -1
+            now_full = self._full
+        if self._announce and now_full != was:
+            self._report(now_full, free, failed)
+        return now_full
+
+    def _report(self, full: bool, free: int, failed: bool) -> None:
+        where = ", ".join(self.paths)
+        if full:
+            why = "a write failed for want of space" if failed else \
+                f"below cloud.min_free_bytes {human_bytes(self.min_free)}"
+            log.warning("storage full: %s free on the filesystem of %s, %s; ingest answers 'busy: storage "
+                        "full' (the edges keep their chunks and retry) until there is room", human_bytes(free),
+                        where, why)
+        else:
+            log.warning("storage: %s free again on the filesystem of %s; ingest resumes", human_bytes(free), where)

@@ -16,6 +16,11 @@ fork) and import no torch. Only raw bytes and small result records cross the pro
 (the queues pickle them; no network bytes are ever unpickled: the bytes stay opaque until our
 decoder reads them). A worker that dies is restarted; the queries it held time out on the edge,
 which retries, and the store's de-duplication makes that safe.
+
+A store write that fails (a full disk: ENOSPC, EDQUOT; EIO) comes back as a `busy` result, and a
+bug in a worker as an `error` result; both are answered at once with `busy: <reason>` (ingest.py),
+so the edge keeps the chunk and retries. `space` (store.FreeSpace) is pickled into each worker:
+they read the watermark the cloud sets and measure the free bytes themselves before each write.
 """
 from __future__ import annotations
 
@@ -28,16 +33,30 @@ import threading
 import time
 from dataclasses import asdict
 
+from selfdreamer.common.metrics import LogLimiter
+
 from .ingest import IngestResult, Rules, ingest_one
 from .store import ChunkStore
 
 log = logging.getLogger(__name__)
+_errors = LogLimiter(log, every_s=30.0)                   # a bug hit by every chunk: one traceback, then counts
 
 
 THREADS_PER_WORKER = 2        # a chunk's fsyncs wait on the disk, not the CPU: overlap two
 
 
-def _worker_main(store_root: str, rules: Rules, tasks, results) -> None:
+def _guarded(store, rules: Rules, key_edge: str, raw: bytes, space) -> IngestResult:
+    """ingest_one, and a result whatever goes wrong (ingest_one answers OSErrors itself)."""
+    try:
+        return ingest_one(store, rules, key_edge, raw, space)
+    except Exception as exc:                              # a bug: answer (busy), keep serving
+        if isinstance(exc, ValueError):
+            return IngestResult("rejected", f"{type(exc).__name__}: {exc}")
+        _errors.error(type(exc).__name__, "ingest worker failed on a chunk from %s", key_edge, exc_info=True)
+        return IngestResult("error", f"internal error: {type(exc).__name__}", detail=f"{type(exc).__name__}: {exc}")
+
+
+def _worker_main(store_root: str, rules: Rules, tasks, results, space=None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # the parent decides when workers end
     store = ChunkStore(store_root)
     parent = os.getppid()
@@ -55,12 +74,7 @@ def _worker_main(store_root: str, rules: Rules, tasks, results) -> None:
                 done.set()
                 return
             token, key_edge, raw = item
-            try:
-                result = ingest_one(store, rules, key_edge, raw)
-            except Exception as exc:                      # disk full, a bug: answer, keep serving
-                result = IngestResult("rejected" if isinstance(exc, ValueError) else "error",
-                                      f"{type(exc).__name__}: {exc}")
-            results.put((token, asdict(result)))
+            results.put((token, asdict(_guarded(store, rules, key_edge, raw, space))))
     threads = [threading.Thread(target=serve, daemon=True) for _ in range(THREADS_PER_WORKER)]
     for t in threads:
         t.start()
@@ -69,8 +83,8 @@ def _worker_main(store_root: str, rules: Rules, tasks, results) -> None:
 
 
 class WorkerPool:
-    def __init__(self, workers: int, store_root: str, rules: Rules, queue_size: int = 256):
-        self.workers, self.store_root, self.rules = workers, store_root, rules
+    def __init__(self, workers: int, store_root: str, rules: Rules, queue_size: int = 256, space=None):
+        self.workers, self.store_root, self.rules, self.space = workers, store_root, rules, space
         self.on_result = lambda token, result: None
         self.processed = 0
         self.busy_s = 0.0                                  # summed decode+store time of the workers
@@ -97,7 +111,8 @@ class WorkerPool:
         self._threads.append(t)
 
     def _spawn(self):
-        p = self._ctx.Process(target=_worker_main, args=(self.store_root, self.rules, self._tasks, self._results),
+        p = self._ctx.Process(target=_worker_main,
+                              args=(self.store_root, self.rules, self._tasks, self._results, self.space),
                               daemon=True, name="selfdreamer-ingest")
         p.start()
         return p
@@ -123,11 +138,7 @@ class WorkerPool:
                 token, fields = self._results.get(timeout=0.2)
             except (queue.Empty, EOFError, OSError):
                 continue
-            result = IngestResult(**fields)
-            if result.status == "error":                   # transient on the cloud's side: let it retry
-                log.error("ingest worker error: %s", result.reason)
-                continue
-            self._deliver(token, result)
+            self._deliver(token, IngestResult(**fields))   # busy / error too: answered at once
 
     def _watch(self) -> None:
         while not self._stop.wait(1.0):
@@ -143,14 +154,7 @@ class WorkerPool:
                 token, key_edge, raw = self._tasks.get(timeout=0.2)
             except queue.Empty:
                 continue
-            try:
-                result = ingest_one(self._store, self.rules, key_edge, raw)
-            except Exception as exc:
-                log.exception("ingest failed")
-                if not isinstance(exc, ValueError):
-                    continue                               # no reply: the edge times out and retries
-                result = IngestResult("rejected", f"{type(exc).__name__}: {exc}")
-            self._deliver(token, result)
+            self._deliver(token, _guarded(self._store, self.rules, key_edge, raw, self.space))
 
     def pids(self) -> list[int]:
         return [p.pid for p in self._procs] if self.workers > 0 else []

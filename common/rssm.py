@@ -142,11 +142,18 @@ class RSSM(nn.Module):
         return State(mean, std, self._sample(mean, std, sample), deter)
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
-                state: State | None = None) -> tuple[State, State]:
-        """Posterior scan over a batch of sequences (B, T, ...) -> (post, prior), both (B, T, ...)."""
+                state: State | None = None, kept: torch.Tensor | None = None) -> tuple[State, State]:
+        """Posterior scan over a batch of sequences (B, T, ...) -> (post, prior), both (B, T, ...).
+
+        `kept` (B, T) bool, given only by a mask-aware learner (agent.mask_aware): where it is
+        False (a masked step, its frame padded) the posterior is the prior of that step, mean, std
+        and sample, so the padded frame updates nothing; post and prior are then equal there.
+        None: every step observes its frame (Algorithm 1 as the paper pads)."""
         B, T = action.shape[:2]
         assert embed.shape[:2] == (B, T) and is_first.shape == (B, T), (embed.shape, action.shape,
                                                                         is_first.shape)
+        assert kept is None or kept.shape == (B, T), (kept.shape, (B, T))
+        masked = None if kept is None else (~kept.bool()).transpose(0, 1).unsqueeze(-1)   # (T, B, 1)
         keep = (~is_first.bool()).to(action.dtype).unsqueeze(-1)          # (B, T, 1)
         a_part = self._action_part(action * keep).transpose(0, 1).contiguous()
         e_part = self._embed_part(embed).transpose(0, 1).contiguous()
@@ -157,9 +164,15 @@ class RSSM(nn.Module):
         for t in range(T):
             deter = self._recurrent(stoch * keep[t], deter * keep[t], a_part[t])
             mean, std = self._post_stats(deter, e_part[t])
+            if masked is not None:                                         # masked: the prior
+                p_mean, p_std = self.prior_stats(deter)
+                mean, std = torch.where(masked[t], p_mean, mean), torch.where(masked[t], p_std, std)
             stoch = self._sample(mean, std, True)
             posts.append(State(mean, std, stoch, deter))
         post = State(*(torch.stack(xs, 1) for xs in zip(*posts)))
         p_mean, p_std = self.prior_stats(post.deter)                       # batched over B*T
         prior = State(p_mean, p_std, self._sample(p_mean, p_std, True), post.deter)
+        if masked is not None:          # the prior at a masked step is the one the scan used, exactly
+            where = masked.transpose(0, 1)                                 # (B, T, 1)
+            prior = State(*(torch.where(where, q, p) for q, p in zip(post, prior)))
         return post, prior

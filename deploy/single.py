@@ -9,7 +9,9 @@ The schedule, in env steps (simulator steps) like the reference:
   3. episodes with the sampled policy; every train.train_every policy steps, train.train_steps
      updates on batches sampled from the replay; every train.eval_every env steps (and first right
      after pretraining, and at the end) train.eval_eps episodes with the policy's mode on the eval
-     environment (fixed seeds, the eval background folder).
+     environment (the eval background folder), fresh episodes each time: the eval env is seeded
+     by (train.eval_seed, this loop's edge id, the env step), edge/process.py eval_seed, so a run
+     with the same seeds evaluates on the same episodes again.
 The episodes are played by the edge's own Actor (edge/actor.py) on the learner's policy, and
 every finished training episode goes the distributed cloud's way: its chunks are encoded, then,
 in place of the outbox and the uplink, decoded and validated (the cloud's ingest rules), written
@@ -47,6 +49,7 @@ from selfdreamer.common.metrics import MetricsLogger
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
 from selfdreamer.edge.envs import make_env
 from selfdreamer.edge.episode import EpisodeMeta
+from selfdreamer.edge.process import eval_seed
 from selfdreamer.protocol import EpisodeChunk, decode
 
 from selfdreamer.common.config import ConfigError, check_device, cli  # noqa: E402
@@ -125,7 +128,7 @@ class ReplaySink:
         if reason:
             raise ValueError(f"chunk {name} refused by the cloud's rules: {reason}")
         if self.store.put(chunk, data) == "stored":
-            self.replay.add(chunk)
+            self.replay.add(chunk, data)              # a compressed replay keeps the bytes as received
         self.seconds += time.perf_counter() - t0
 
 
@@ -140,9 +143,8 @@ def _actor(env, weights, sink, cfg: Config, seed: int) -> Actor:
 
 def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0) -> list[float]:
     """Returns of `episodes` eval episodes (the policy's mode; nothing uploaded) on a fresh eval
-    env seeded `seed`: the same initial states every call, so a policy's and a random policy's
-    returns compare on equal episodes. `weights.current() -> (policy, version)`; each episode
-    starts with a fresh carry."""
+    env seeded `seed` (the same seed, the same initial states). `weights.current() -> (policy,
+    version)`; each episode starts with a fresh carry."""
     stop = threading.Event()
     with make_env(cfg.env, seed=seed, eval=True) as env:
         actor = _actor(env, weights, None, cfg, actor_seed)
@@ -150,7 +152,8 @@ def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0
 
 
 def random_eval_returns(cfg: Config, episodes: int | None = None, seed: int | None = None) -> list[float]:
-    """The uniform random policy's returns on the loop's eval episodes (same seeds)."""
+    """The uniform random policy's returns on the episodes of the eval env seeded train.eval_seed
+    (or `seed`): a fixed sample from the distribution the loop's evaluations draw from."""
     return evaluate(cfg, RandomPolicyOnly(), cfg.train.eval_eps if episodes is None else episodes,
                     cfg.train.eval_seed if seed is None else seed, actor_seed=cfg.train.seed + 12345)
 
@@ -276,7 +279,7 @@ class Trainer:
     def evaluate(self) -> list[float]:
         start = time.perf_counter()
         returns = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps,
-                           self.cfg.train.eval_seed)
+                           eval_seed(self.cfg, EDGE_ID, self.env_step))     # fresh episodes per eval
         self.timing["eval"] += time.perf_counter() - start
         self.last_eval, self.last_eval_step = float(np.mean(returns)), self.env_step
         every = self.cfg.train.eval_every

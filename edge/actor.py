@@ -23,6 +23,16 @@ With `step_hz` the loop keeps a real device's control rate (simulation is faster
 Back-pressure: before an episode starts, the outbox must have room for one more episode of the
 size of the last one; if not, the loop stops stepping (and the outbox says so) until the uplink
 frees space. Nothing is ever dropped to make room.
+
+A full disk: when writing a finished episode's chunk fails with ENOSPC, EDQUOT or EIO (outbox.py's
+DISK_FULL; EIO is retried too, as it may be transient), the loop stops stepping, keeps the episode in
+memory, logs once that it is paused (the outbox's path and the error), retries the write with
+back-off (`disk_retry_s`: the first and the longest wait; the waits end at once on `stop`), and logs
+once when every chunk is written and stepping resumes. A stop while paused (or while waiting for
+room) returns None, says that the episode was not saved, and counts it in `unsaved_episodes`.
+
+`episodes`, `steps`, `env_steps` and `bandwidth` count the training episodes saved: every chunk
+handed to the outbox (with no outbox: finished).
 """
 from __future__ import annotations
 
@@ -40,7 +50,7 @@ from selfdreamer.protocol import encode
 from .accounting import BandwidthCounters, EpisodeBytes, episode_bytes
 from .env import Step
 from .episode import EpisodeMeta, EpisodeRecorder
-from .outbox import Outbox
+from .outbox import DISK_FULL, Outbox, OutboxFull
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +76,7 @@ class RandomPolicyOnly:
 
 class Actor:
     def __init__(self, env, weights, outbox: Outbox | None, meta: EpisodeMeta, chunk_steps: int,
-                 seed: int = 0, step_hz: float = 0.0):
+                 seed: int = 0, step_hz: float = 0.0, disk_retry_s: tuple[float, float] = (0.2, 10.0)):
         self.env, self.weights, self.outbox = env, weights, outbox
         self.step_period = 1.0 / step_hz if step_hz > 0 else 0.0
         self.meta, self.chunk_steps = meta, chunk_steps
@@ -74,6 +84,9 @@ class Actor:
         self.bandwidth = BandwidthCounters()
         self.steps = self.env_steps = self.episodes = 0
         self.eval_episodes = 0
+        self.unsaved_episodes = 0         # finished, but a stop came before every chunk was in the outbox
+        self.disk_retry_s = disk_retry_s
+        self.disk_full_s, self.disk_full_pauses = 0.0, 0   # time stopped on a failing outbox write
         self.act_s = self.env_s = 0.0     # time in policy_step and in env.step
         self._last_size = 0
         self._lock = threading.Lock()
@@ -140,7 +153,11 @@ class Actor:
         encoded = [encode(c) for c in chunks]
         nbytes = episode_bytes(chunks, encoded)
         steps, env_steps = rec.steps - 1, self.env.env_steps - env_steps0
-        with self._lock:
+        if not eval and self.outbox is not None and not self._enqueue(chunks, encoded, stop):
+            with self._lock:
+                self.unsaved_episodes += 1
+            return None
+        with self._lock:                  # counted once saved: a stop while it waited is not an episode
             if eval:
                 self.eval_episodes += 1
             else:
@@ -148,20 +165,54 @@ class Actor:
                 self.steps += steps
                 self.env_steps += env_steps
                 self.bandwidth.add(nbytes)
-        if not eval and self.outbox is not None:
-            if not self._enqueue(chunks, encoded, stop):
-                return None
         return EpisodeResult(meta.episode_id, eval, steps, env_steps, ret,
                              min(c.policy_version for c in chunks), len(chunks), nbytes)
 
     def _enqueue(self, chunks, encoded, stop) -> bool:
+        """Every chunk into the outbox, waiting for room and out a full disk; False if `stop` came first."""
         self._last_size = sum(len(b) for b in encoded)
-        for chunk, data in zip(chunks, encoded):
-            if not self.outbox.wait_for_room(len(data), stop):
-                log.warning("stopped while the outbox was full: episode %s not saved", chunk.episode_id)
-                return False
-            self.outbox.put(data, f"{chunk.episode_id}-{chunk.chunk_index}")
+        paused = None                                 # [since, failed writes] while the disk is full
+        for i, (chunk, data) in enumerate(zip(chunks, encoded)):
+            name = f"{chunk.episode_id}-{chunk.chunk_index}"
+            delay = self.disk_retry_s[0]
+            while True:
+                if not self.outbox.wait_for_room(len(data), stop):
+                    return self._unsaved(chunk.episode_id, "the outbox was full", i, len(chunks))
+                try:
+                    self.outbox.put(data, name)
+                    break
+                except OutboxFull:                    # another producer took the room: wait again
+                    continue
+                except OSError as exc:
+                    if exc.errno not in DISK_FULL:
+                        raise
+                    if paused is None:
+                        paused = [time.monotonic(), 0]
+                        log.error("outbox disk full, pausing the environment: %s. The episode waits in "
+                                  "memory (%d of %d chunks written, %d bytes to go); retrying after "
+                                  "%gs, backing off to every %gs", exc, i, len(chunks),
+                                  sum(len(b) for b in encoded[i:]), *self.disk_retry_s)
+                    paused[1] += 1
+                if stop.wait(delay):
+                    self._end_pause(paused)
+                    return self._unsaved(chunk.episode_id, "the outbox disk was full", i, len(chunks))
+                delay = min(2 * delay, self.disk_retry_s[1])
+        if paused is not None:
+            self._end_pause(paused)
+            log.warning("outbox disk has room again: episode %s written after %d failed write(s) in %.1fs; "
+                        "resuming the environment", chunks[0].episode_id, paused[1], time.monotonic() - paused[0])
         return True
+
+    def _end_pause(self, paused) -> None:
+        if paused is not None:
+            with self._lock:
+                self.disk_full_s += time.monotonic() - paused[0]
+                self.disk_full_pauses += 1
+
+    def _unsaved(self, episode_id: str, why: str, written: int, total: int) -> bool:
+        log.warning("stopped while %s: episode %s not saved (%d of its %d chunks are in the outbox, the "
+                    "rest were only in memory)", why, episode_id, written, total)
+        return False
 
 
 def item_ids(item) -> tuple[str, int]:

@@ -165,10 +165,15 @@ class Edge:
         return self.process.counters()
 
     def summary(self, status: int | None = None) -> dict:
-        """selfdreamer-edge --summary's JSON."""
+        """selfdreamer-edge --summary's JSON. `saved_episodes` (= counters["episodes"], the rows of
+        `episodes`) counts the training episodes whose every chunk is in the outbox or acknowledged;
+        `unsaved_episodes` those finished but stopped before that; `stop_reason` is "signal" (stop was
+        set), "deadline" or None (not stopped early)."""
         p = self.process
-        return {"edge_id": self.edge_id, "status": status, "counters": p.counters(), "returns": p.returns,
-                "episodes": p.episode_log, "swaps": p.weights.swap_log, "t_run": p.t_run, "t_end": time.time()}
+        return {"edge_id": self.edge_id, "status": status, "stop_reason": p.stop_reason,
+                "saved_episodes": p.actor.episodes, "unsaved_episodes": p.actor.unsaved_episodes,
+                "counters": p.counters(), "returns": p.returns, "episodes": p.episode_log,
+                "swaps": p.weights.swap_log, "t_run": p.t_run, "t_end": time.time()}
 
     def close(self) -> None:
         self.stop.set()

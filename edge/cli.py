@@ -19,7 +19,9 @@ or a stand-alone deploy/router.py). It opens at once even when the router is dow
 itself; chunks wait in the outbox meanwhile. Useful settings (--set): edge.step_hz (keep a real
 device's control rate), edge.max_cloud_lag (pause between episodes while the learner owes more
 updates than this, keeping the train ratio in wall-clock time), edge.in_flight, edge.chunk_steps,
-edge.outbox_max_bytes (back-pressure bound), edge.stats_every_s.
+edge.outbox_max_bytes (back-pressure bound; at most what the outbox's disk holds at start),
+edge.retry_min_s / edge.retry_max_s (the back-off of uploads, and of outbox writes on a full disk),
+edge.stats_every_s.
 
 --secure DIR/edges/<edge-id> (a folder made by `selfdreamer-secure`): mTLS with the edge's
 certificate, whose common name is the edge id (a different --edge-id is refused), a tls/ or quic/
@@ -27,7 +29,8 @@ certificate, whose common name is the edge id (a different --edge-id is refused)
 above the last accepted one (kept in <outbox>/weights-version.json) are acted on.
 
 Exit status: 0 when done (with --episodes N: all N training episodes acknowledged), 1 when the
-deadline passed or a signal stopped it first (the reason is printed), 2 for a usage or config error,
+deadline passed or a signal stopped it first (the reason and the episodes saved are printed; an
+episode counts as saved once every chunk is in the outbox), 2 for a usage or config error,
 3 when chunks were rejected by the cloud (they are in <outbox>/quarantine).
 """
 from __future__ import annotations

@@ -3,6 +3,7 @@
     proc = EdgeProcess(cfg, net, stop, env=env)   # net: a Transport (or protocol/fake.py's)
     proc.start()                                  # token, uplink, weights, eval requests, stats
     status = proc.run(episodes=10)                # the exit status (0, 1, 3), as selfdreamer-edge's
+    proc.stop_reason                              # "signal" (stop was set), "deadline" or None
     for step in proc.steps(): ...                 # or: the caller owns the loop
     proc.close()
 
@@ -29,9 +30,12 @@ log = logging.getLogger("selfdreamer.edge")
 MAX_RETURN_ROWS = 50                   # EdgeStats.returns keeps the latest rows (the cloud dedupes)
 
 
-def eval_seed(cfg, edge_id: str) -> int:
-    """Eval episodes: fixed seeds (as the single-process loop), distinct per edge."""
-    return cfg.train.eval_seed + zlib.crc32(edge_id.encode()) % 1_000_003
+def eval_seed(cfg, edge_id: str, request_id: int) -> int:
+    """The eval env's seed for one evaluation: fresh episodes at every evaluation, distinct per
+    edge, and the same again for the same train.eval_seed, edge id and request id (or, in the
+    single-process loop, the env step the evaluation ran at)."""
+    key = [int(cfg.train.eval_seed), zlib.crc32(edge_id.encode()), int(request_id)]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
 class EdgeProcess:
@@ -60,8 +64,8 @@ class EdgeProcess:
         self._owns_env = env is None                    # an env handed in stays its owner's to close
         self.env = env if env is not None else envs(cfg.train.seed, False)
         self.outbox = Outbox(outdir, e.outbox_max_bytes)
-        # eval episodes: a fresh env per request with fixed seeds, distinct per edge
-        self._make_eval_env = lambda: envs(eval_seed(cfg, self.edge_id), True)
+        # eval episodes: a fresh env per request, seeded by (train.eval_seed, edge, request)
+        self._make_eval_env = lambda request_id: envs(eval_seed(cfg, self.edge_id, request_id), True)
         action_dim = self.env.action_dim
         fp = fingerprint(cfg.model, action_dim)
         verifier = state_file = None
@@ -74,7 +78,7 @@ class EdgeProcess:
                                        verifier=verifier, state_file=state_file)
         meta = EpisodeMeta(self.run_id, self.edge_id, self.env.task, self.env.period, self.env.phase)
         self.actor = Actor(self.env, self.weights, self.outbox, meta, e.chunk_steps, seed=cfg.train.seed,
-                           step_hz=e.step_hz)
+                           step_hz=e.step_hz, disk_retry_s=(e.retry_min_s, e.retry_max_s))
         self.uplink = Uplink(net, self.outbox, keys.ingest(self.run_id, self.edge_id), in_flight=e.in_flight,
                              timeout=e.ack_timeout_s, retry_min=e.retry_min_s, retry_max=e.retry_max_s,
                              item_ids=item_ids, seed=cfg.train.seed)
@@ -87,9 +91,10 @@ class EdgeProcess:
         self.learner_wait_s = 0.0
         self._mismatch_told = -1e9
         self._told_short = False
-        log.info("edge %s: task %s, P=%d, run %s, server %s, outbox %s (%d chunks waiting), fingerprint %s",
-                 self.edge_id, self.env.task, self.env.period, self.run_id, e.server, outdir,
-                 self.outbox.depth(), fp)
+        self.stop_reason: str | None = None             # why the loop ended early: "signal" or "deadline"
+        log.info("edge %s: task %s, P=%d, run %s, server %s, outbox %s (%d chunks waiting, limit %d bytes), "
+                 "fingerprint %s", self.edge_id, self.env.task, self.env.period, self.run_id, e.server, outdir,
+                 self.outbox.depth(), self.outbox.max_bytes, fp)
 
     # -- network wiring ------------------------------------------------------------------------
     def start(self) -> None:
@@ -117,11 +122,14 @@ class EdgeProcess:
     def counters(self) -> dict[str, float]:
         a, up = self.actor, self.uplink.stats.snapshot()
         out = {"steps": a.steps, "env_steps": a.env_steps, "episodes": a.episodes,
-               "eval_episodes": a.eval_episodes, **a.bandwidth.as_counters(),
+               "unsaved_episodes": a.unsaved_episodes, "eval_episodes": a.eval_episodes,
+               **a.bandwidth.as_counters(),
                "sent_bytes": up["sent_bytes"], "acked_bytes": up["acked_bytes"], "acked": up["acked"],
                "duplicates": up["duplicates"], "rejected": up["rejected"], "retries": up["retries"],
                "outbox_depth": self.outbox.depth(), "outbox_bytes": self.outbox.bytes(),
                "quarantined": self.outbox.quarantined, "backpressure_s": self.outbox.waited_s,
+               "outbox_limit_bytes": self.outbox.max_bytes, "disk_full_s": a.disk_full_s,
+               "disk_full_pauses": a.disk_full_pauses,
                "act_s": a.act_s, "env_s": a.env_s, "uptime_s": time.monotonic() - self.t0,
                "bad_messages": self.bad_messages, "learner_wait_s": self.learner_wait_s,
                "architecture_mismatch": 1.0 if self.weights.mismatch else 0.0,
@@ -150,7 +158,7 @@ class EdgeProcess:
         from .actor import Actor
         from .episode import EpisodeMeta
         rets, versions = [], []
-        with self._make_eval_env() as env:
+        with self._make_eval_env(req.request_id) as env:
             meta = EpisodeMeta(self.run_id, self.edge_id, env.task, env.period, env.phase)
             actor = Actor(env, self.weights, None, meta, self.cfg.edge.chunk_steps, seed=req.request_id,
                           step_hz=self.cfg.edge.step_hz)
@@ -205,6 +213,12 @@ class EdgeProcess:
     def _out_of_time(self) -> bool:
         return self.stop.is_set() or time.monotonic() > self.deadline
 
+    def _note_stop(self) -> None:
+        """Remember why the loop ended early (the first reason), for the final line and the summary."""
+        if self.stop_reason is None:
+            self.stop_reason = ("signal" if self.stop.is_set() else
+                                "deadline" if time.monotonic() > self.deadline else None)
+
     def _goal(self, episodes: int | None) -> int:
         """The episode count to reach: `episodes` more (default edge.episodes), 0 = no limit."""
         n = self.cfg.edge.episodes if episodes is None else episodes
@@ -220,6 +234,13 @@ class EdgeProcess:
     def _steps(self, target: int):
         if not self.t_run:
             self.t_run = time.time()
+        try:
+            yield from self._episodes(target)
+        finally:
+            if target <= 0 or self.actor.episodes < target:
+                self._note_stop()
+
+    def _episodes(self, target: int):
         while not self._out_of_time() and (target <= 0 or self.actor.episodes < target):
             try:
                 req = self._evals.get_nowait()
@@ -259,8 +280,20 @@ class EdgeProcess:
         for _ in self._steps(target):
             pass
         if target <= 0:
-            return 0 if not self.outbox.quarantined else 3
-        return self._finish(target)
+            status = 0 if not self.outbox.quarantined else 3
+        else:
+            status = self._finish(target)
+        log.log(logging.WARNING if self.stop_reason else logging.INFO, "edge %s %s", self.edge_id, self.outcome())
+        return status
+
+    def outcome(self) -> str:
+        """The final line's words: why it stopped and what was saved (counted once every chunk of an
+        episode is in the outbox; acknowledged chunks have left it)."""
+        a = self.actor
+        why = f"stopped ({self.stop_reason})" if self.stop_reason else "done"
+        return (f"{why}: {a.episodes} training episode(s) saved (every chunk in the outbox or acknowledged), "
+                f"{a.unsaved_episodes} finished but not saved; {self.uplink.stats.snapshot()['acked']} chunk(s) "
+                f"acknowledged, {self.outbox.depth()} waiting in {self.outbox.root}")
 
     def wait_acked(self) -> bool:
         """Until every chunk in the outbox is acknowledged (serving eval requests), the deadline
@@ -270,6 +303,8 @@ class EdgeProcess:
                 self._run_eval(self._evals.get(timeout=0.2))
             except queue.Empty:
                 pass
+        if self.outbox.depth():
+            self._note_stop()
         return not self.outbox.depth()
 
     def _finish(self, target: int) -> int:
@@ -277,11 +312,15 @@ class EdgeProcess:
         self.wait_acked()
         self.publish_stats()
         if self.actor.episodes < target:
+            self._note_stop()
             print(f"selfdreamer-edge: stopped after {self.actor.episodes} of {target} episodes "
-                  f"({'signal' if self.stop.is_set() else 'deadline'})", file=sys.stderr)
+                  f"({self.stop_reason or 'deadline'}): {self.actor.episodes} saved, "
+                  f"{self.actor.unsaved_episodes} finished but not saved, {self.outbox.depth()} chunk(s) "
+                  f"waiting in {self.outbox.root}", file=sys.stderr)
             return 1
         if self.outbox.depth():
-            print(f"selfdreamer-edge: deadline passed with {self.outbox.depth()} chunk(s) not acknowledged "
+            why = "stopped by a signal" if self.stop_reason == "signal" else "deadline passed"
+            print(f"selfdreamer-edge: {why} with {self.outbox.depth()} chunk(s) not acknowledged "
                   f"(they stay in {self.outbox.root} and are sent on the next start)", file=sys.stderr)
             return 1
         if self.outbox.quarantined:

@@ -6,6 +6,12 @@ leaves the outbox only when an Ack says "stored" or "duplicate"; "rejected" send
 propagated), a `busy` or `Timeout` error, a reply we cannot decode -- retries the item with
 exponential back-off and jitter. The cloud de-duplicates by (episode_id, chunk_index), so sending a
 chunk twice is harmless; losing one is what this module exists to prevent.
+
+Any error reply whose payload starts with `busy` is busy (counted in `busy`): plain `busy` (a full
+queue, an edge over its share) or `busy: <reason>` (protocol/README.md), e.g. `busy: storage full`
+when the cloud's disk is below cloud.min_free_bytes. A busy reply with a reason is logged once
+when it starts (with the reason) and once when uploads are acknowledged again; the chunks stay in
+the outbox meanwhile.
 """
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 
 from selfdreamer.protocol import Ack, ProtocolError, decode
+from selfdreamer.protocol.netvalues import busy_reason
 
 from .outbox import Item, Outbox
 
@@ -54,7 +61,7 @@ def interpret(replies, expect_episode: str = "", expect_chunk: int = -1) -> tupl
     reasons = []
     for r in replies:
         if not r.ok:
-            reasons.append(r.payload[:200].decode("utf-8", "replace"))
+            reasons.append(r.payload[:256].decode("utf-8", "replace"))   # `busy: ` + a 200-char reason
             continue
         try:
             ack = decode(r.payload, expect=Ack)
@@ -72,6 +79,15 @@ def interpret(replies, expect_episode: str = "", expect_chunk: int = -1) -> tupl
             return "duplicate", ""
         reasons.append(f"unknown ack status {ack.status!r}")
     return "retry", "; ".join(reasons)
+
+
+def busy_of(reason: str) -> str | None:
+    """The busy reason of a `retry` verdict's reason (None: not busy; '' for a plain `busy`)."""
+    for part in reason.split("; "):
+        why = busy_reason(part.encode())
+        if why is not None:
+            return why
+    return None
 
 
 def backoff(attempts: int, lo: float, hi: float, rng: random.Random) -> float:
@@ -95,6 +111,8 @@ class Uplink:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._down_since: float | None = None
+        self._busy_since: tuple[float, str] | None = None    # (since, reason) of a busy reply with a reason
+        self._busy_lock = threading.Lock()
 
     def start(self) -> "Uplink":
         for i in range(self.in_flight):
@@ -134,6 +152,7 @@ class Uplink:
         verdict, reason = interpret(self._querier.get(data), *self.item_ids(item))
         if verdict in ("acked", "duplicate"):
             self._note_up()
+            self._note_not_busy()
             self.outbox.done(item)
             self.stats.add(acked=1, acked_bytes=len(data), duplicates=int(verdict == "duplicate"))
             with self.stats._lock:
@@ -143,9 +162,11 @@ class Uplink:
             self.outbox.quarantine(item, reason)
             self.stats.add(rejected=1)
         else:
-            self.stats.add(retries=1, no_reply=int(reason == "no reply"),
-                           busy=int(reason == "busy"))
-            if reason not in ("no reply", "busy"):
+            why = busy_of(reason)
+            self.stats.add(retries=1, no_reply=int(reason == "no reply"), busy=int(why is not None))
+            if why:
+                self._note_busy(why)
+            elif why is None and reason != "no reply":
                 log.warning("upload of %s not acknowledged (%s); retrying", item.name, reason)
             self.outbox.release(item, self._delay(item))
 
@@ -153,6 +174,21 @@ class Uplink:
         if self._down_since is None:
             self._down_since = time.monotonic()
             log.warning("uplink: %s; chunks stay in the outbox and are retried with back-off", why)
+
+    def _note_busy(self, why: str) -> None:
+        with self._busy_lock:
+            if self._busy_since is not None:
+                return
+            self._busy_since = (time.monotonic(), why)
+        log.warning("uplink: the cloud answers busy: %s; chunks stay in the outbox (%d) and are retried "
+                    "with back-off", why, self.outbox.depth())
+
+    def _note_not_busy(self) -> None:
+        with self._busy_lock:
+            since, self._busy_since = self._busy_since, None
+        if since is not None:
+            log.warning("uplink: the cloud acknowledges uploads again after %.1fs of busy: %s",
+                        time.monotonic() - since[0], since[1])
 
     def _note_up(self) -> None:
         if self._down_since is not None:

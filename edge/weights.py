@@ -14,12 +14,22 @@ being written (a non-blocking lock), so a swap costs nothing and a slow load del
 A wrong architecture fingerprint is refused with a clear error and counted; the edge keeps acting
 with what it has.
 
+Deltas (PolicyDelta, protocol/README.md kind 8): the receiver keeps the tensors of the newest
+version it loaded (`weights_held_version` in its statistics, which the cloud reads to pick a
+broadcast's base). A delta against that version is applied and checked against its checksum
+(protocol/delta.py); a delta against another version is ignored and `weights/latest` is asked with a
+WeightsQuery naming the held version (the cloud answers a delta from it, or a full snapshot); a
+delta that does not rebuild (checksum mismatch, unknown names, bad lengths) is ignored and a full
+snapshot is asked for (held version -1). Deltas are verified, version-checked and recorded exactly
+like full weights.
+
 With a `verifier` (protocol/signing.py; the edge's --secure folder holds the cloud's public key)
 every message's Ed25519 signature is checked first, before any tensor is decoded: a forged,
 truncated or unsigned message is refused and counted (`weights_rejected_signature`). Versions only
 go up: with `state_file` the last accepted version is kept on disk (next to the outbox), so a
 replayed old message cannot move the edge back, restarts included; the version it had is accepted
-again after a restart (the cloud's `latest` answers it).
+again after a restart (the cloud's `latest` answers it). If that record cannot be written (a full
+disk), the edge logs it once with the path, keeps the version in memory and writes it again later.
 """
 from __future__ import annotations
 
@@ -32,16 +42,20 @@ from typing import Callable
 
 from selfdreamer.common.fsutil import atomic_write
 from selfdreamer.common.weights import WeightsMismatch, import_policy
-from selfdreamer.protocol import CloudStats, PolicyWeights, ProtocolError, decode, keys
+from selfdreamer.protocol import (CloudStats, PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode,
+                                  encode, keys)
+from selfdreamer.protocol.delta import apply_delta
 
 log = logging.getLogger(__name__)
+
+RECORD_RETRY_S = 5.0          # a weights-version record that could not be written is tried again after this
 
 
 class WeightsReceiver:
     def __init__(self, transport, run_id: str, make_policy: Callable[[], object], fingerprint: str,
                  *, stale_after_s: float = 5.0, query_timeout: float = 10.0, verifier=None,
-                 state_file: str | None = None):
-        self.transport, self.run_id = transport, run_id
+                 state_file: str | None = None, edge_id: str = "edge"):
+        self.transport, self.run_id, self.edge_id = transport, run_id, edge_id
         self.verifier, self.state_file = verifier, state_file
         self._floor = _read_floor(state_file, run_id)   # never accept a version below this
         self.fingerprint = fingerprint
@@ -54,6 +68,12 @@ class WeightsReceiver:
         self.version = -1                  # the version in use by the control loop
         self.updates = 0                   # learner updates of the version in use
         self._loaded_version = -1          # newest version loaded (maybe not yet swapped in)
+        self._held: tuple[int, dict] | None = None   # (version, tensors) of that one: a delta's base
+        self._ask: int | None = None       # ask weights/latest now, naming this held version (-1: full)
+        self._offer_lock = threading.Lock()  # one message at a time checks, rebuilds and loads
+        self._record_pending: int | None = None      # a version accepted but not yet on disk
+        self._record_failing = False
+        self._record_retry_at = 0.0
         self._announced = (-1, 0.0)        # (version, since) seen in CloudStats
         self.cloud_lag = (0.0, 0.0)        # (updates the learner owes, when heard) from CloudStats
         self.mismatch: str | None = None   # why the cloud's weights cannot be used here (architecture)
@@ -61,7 +81,9 @@ class WeightsReceiver:
         self._fetch_now = threading.Event()
         self.counters = {"weights_bytes": 0, "weights_messages": 0, "weights_loaded": 0, "swaps": 0,
                          "weights_refused": 0, "weights_bad": 0, "weights_stale": 0, "latest_queries": 0,
-                         "weights_rejected_signature": 0}
+                         "weights_rejected_signature": 0, "weights_delta_loaded": 0,
+                         "weights_delta_base_miss": 0, "weights_delta_bad": 0,
+                         "weights_record_failures": 0}
         self._last_refusal = 0.0
         self.swap_log: list[tuple[int, float]] = []     # (version, time.time() of the swap)
         self._lock = threading.Lock()
@@ -93,7 +115,7 @@ class WeightsReceiver:
         self.offer(msg.payload)
 
     def offer(self, data: bytes) -> bool:
-        """Verify, decode and load one encoded PolicyWeights; True if it became the next version."""
+        """Verify, decode and load one encoded PolicyWeights or PolicyDelta; True if it became the next version."""
         if self.verifier is not None:
             try:
                 self.verifier.verify(data)            # before anything of the payload is decoded
@@ -102,11 +124,17 @@ class WeightsReceiver:
                 self._refusal(f"refusing a weights message ({len(data)} bytes): {exc}")
                 return False
         try:
-            weights = decode(data, expect=PolicyWeights)
+            weights = decode(data)
+            if not isinstance(weights, (PolicyWeights, PolicyDelta)):
+                raise ProtocolError("kind", f"got {type(weights).__name__}, expected PolicyWeights or PolicyDelta")
         except ProtocolError as exc:
             self._count(weights_bad=1)
             log.warning("ignoring a malformed weights message (%d bytes): %s", len(data), exc)
             return False
+        with self._offer_lock:
+            return self._accept(weights)
+
+    def _accept(self, weights) -> bool:
         if weights.run_id != self.run_id:
             self._count(weights_bad=1)
             log.warning("ignoring weights of run %r (this edge is in run %r)", weights.run_id, self.run_id)
@@ -127,11 +155,27 @@ class WeightsReceiver:
                              "cloud's --preset/--config/--set model options")
             log.error("refusing weights: %s", self.mismatch)
             return False
+        tensors = weights.tensors
+        if isinstance(weights, PolicyDelta):
+            held_version, held = self._held or (-1, {})
+            try:
+                tensors = apply_delta(held, held_version, weights)
+            except ProtocolError as exc:
+                if exc.field == "PolicyDelta.base_version":     # we missed a version: catch up from ours
+                    self._count(weights_delta_base_miss=1)
+                    log.debug("weights delta v%d: %s; asking weights/latest", weights.version, exc)
+                    self._ask_latest(held_version)
+                else:                                           # our copy is not the cloud's: start over
+                    self._count(weights_delta_bad=1)
+                    log.warning("refusing weights delta v%d -> v%d: %s; asking for a full snapshot",
+                                weights.base_version, weights.version, exc)
+                    self._ask_latest(-1)
+                return False
         with self._load_lock:
             if self._standby is None:
                 self._standby = self._make_policy()
             try:
-                import_policy(self._standby, weights.tensors, weights.fingerprint)
+                import_policy(self._standby, tensors, weights.fingerprint)
             except WeightsMismatch as exc:
                 self._count(weights_refused=1)
                 log.error("refusing weights version %d: %s", weights.version, exc)
@@ -139,11 +183,39 @@ class WeightsReceiver:
             self._loaded_version = weights.version
             self._ready = (self._standby, weights.version, weights.updates, time.time())
             self.mismatch = None
+        # a delta's base: the float tensors exactly as loaded (decoded arrays are read-only, never changed)
+        self._held = (weights.version, tensors) if weights.dtype in ("float16", "float32") else None
         if self.state_file and weights.version > self._floor:
             self._floor = weights.version
-            _write_floor(self.state_file, self.run_id, weights.version)
-        self._count(weights_loaded=1)
+            self._record_pending = weights.version
+            self._record_floor()
+        self._count(weights_loaded=1, weights_delta_loaded=int(isinstance(weights, PolicyDelta)))
         return True
+
+    def _ask_latest(self, held_version: int) -> None:
+        self._ask = held_version
+        self._fetch_now.set()
+
+    def _record_floor(self) -> None:
+        """Write the pending version record; on failure log once (with the path) and retry later."""
+        version = self._record_pending
+        if version is None:
+            return
+        try:
+            atomic_write(self.state_file, json.dumps({"run_id": self.run_id, "version": int(version)}).encode())
+        except OSError as exc:                  # the weights are loaded; only the record is missing
+            self._count(weights_record_failures=1)
+            self._record_retry_at = time.monotonic() + RECORD_RETRY_S
+            if not self._record_failing:
+                self._record_failing = True
+                log.error("could not record weights version %d in %s: %s; keeping it in memory, trying again "
+                          "every %.0fs", version, self.state_file, exc, RECORD_RETRY_S)
+            return
+        if self._record_pending == version:
+            self._record_pending = None
+        if self._record_failing:
+            self._record_failing = False
+            log.info("weights version %d recorded in %s again", version, self.state_file)
 
     def _refusal(self, text: str) -> None:
         now = time.monotonic()                  # a flood of forgeries must not flood the log
@@ -163,22 +235,30 @@ class WeightsReceiver:
             self._announced = (version, time.monotonic())
 
     def _fetch_loop(self) -> None:
-        """Ask `weights/latest` at start and whenever an announced version has not arrived."""
+        """Ask `weights/latest` at start, whenever an announced version has not arrived, and when a
+        delta could not be applied; the query names the version held (-1: a full snapshot)."""
         key = keys.weights_latest(self.run_id)
         while not self._stop.is_set():
             self._fetch_now.wait(1.0)
             self._fetch_now.clear()
             if self._stop.is_set():
                 return
+            if self._record_pending is not None and time.monotonic() >= self._record_retry_at:
+                with self._offer_lock:
+                    self._record_floor()
+            ask, self._ask = self._ask, None
             announced, since = self._announced
             missing = self._loaded_version < 0 or (
                 announced > self._loaded_version and time.monotonic() - since > self.stale_after_s)
-            if not missing:
+            if ask is None and not missing:
                 continue
+            held = ask if ask is not None else (self._held[0] if self._held else -1)
+            query = encode(WeightsQuery(run_id=self.run_id, edge_id=self.edge_id, held_version=held))
             try:
-                replies = self.transport.get(key, timeout=self.query_timeout)
+                replies = self.transport.get(key, payload=query, timeout=self.query_timeout)
             except Exception as exc:
                 log.debug("weights/latest query failed: %s", exc)
+                self._ask = ask if self._ask is None else self._ask
                 self._stop.wait(1.0)
                 continue
             self._count(latest_queries=1)
@@ -213,6 +293,7 @@ class WeightsReceiver:
         with self._lock:
             out = {k: float(v) for k, v in self.counters.items()}
         out["policy_version"] = float(self.version)
+        out["weights_held_version"] = float(self._held[0] if self._held else self._loaded_version)
         return out
 
 
@@ -227,10 +308,3 @@ def _read_floor(path: str | None, run_id: str) -> int:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: unreadable record of the last accepted weights version ({exc}); "
                          "delete it to accept any version") from None
-
-
-def _write_floor(path: str, run_id: str, version: int) -> None:
-    try:
-        atomic_write(path, json.dumps({"run_id": run_id, "version": int(version)}).encode())
-    except OSError as exc:                      # the weights are loaded; only the record is missing
-        log.error("could not record weights version %d in %s: %s", version, path, exc)

@@ -4,7 +4,7 @@
     data = encode(chunk)                      # validates, then bytes; len(data) is the wire size
     chunk = decode(data, expect=EpisodeChunk) # raises ProtocolError, and only that, on bad input
 
-    signed = Signer(signing_key).sign(encode(weights))   # PolicyWeights only (signing.py)
+    signed = Signer(signing_key).sign(encode(weights))   # PolicyWeights / PolicyDelta only (signing.py)
     Verifier(verify_key).verify(signed)                   # ProtocolError "signature" unless it holds
 
 protocol/README.md documents the bytes exactly. No torch here; zenoh only in transport.py.
@@ -12,8 +12,9 @@ protocol/README.md documents the bytes exactly. No torch here; zenoh only in tra
 from . import keys
 from .codec import decode, encode
 from .errors import ProtocolError
-from .messages import Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult, PolicyWeights
+from .messages import (Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult, PolicyDelta,
+                       PolicyWeights, WeightsQuery)
 from .signing import Signer, Verifier
 
-__all__ = ["EpisodeChunk", "PolicyWeights", "Ack", "EdgeStats", "CloudStats", "EvalRequest",
-           "EvalResult", "encode", "decode", "ProtocolError", "keys", "Signer", "Verifier"]
+__all__ = ["EpisodeChunk", "PolicyWeights", "PolicyDelta", "WeightsQuery", "Ack", "EdgeStats", "CloudStats",
+           "EvalRequest", "EvalResult", "encode", "decode", "ProtocolError", "keys", "Signer", "Verifier"]

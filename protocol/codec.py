@@ -4,7 +4,7 @@
     magic version kind flags              one zstd frame of the body:
     payload_len body_len header_len crc     header (msgpack map, header_len bytes), zero pad to 8,
                                             array buffers, each zero-padded to a multiple of 8
-    [signature (64 bytes): only with flags bit 1, only on PolicyWeights; see signing.py]
+    [signature (64 bytes): only with flags bit 1, only on PolicyWeights/PolicyDelta; see signing.py]
 
 protocol/README.md is the normative description; this file implements it. decode() trusts
 nothing: every length is checked against a fixed cap before anything is allocated for it, the
@@ -31,8 +31,9 @@ VERSION = 1
 FLAG_ZSTD = 0x01              # bit 0: the payload is one zstd frame (always set in version 1)
 FLAG_SIGNED = 0x02            # bit 1: an Ed25519 signature follows the payload (signing.py)
 SIGNATURE_SIZE = 64           # Ed25519 (RFC 8032); not counted in payload_len, not in the crc
-SIGNED_FLAGS = FLAG_ZSTD | FLAG_SIGNED   # 0x03, allowed for SIGNED_TYPE only
-SIGNED_TYPE = messages.PolicyWeights   # only what an edge loads and runs is signed
+SIGNED_FLAGS = FLAG_ZSTD | FLAG_SIGNED   # 0x03, allowed for SIGNED_TYPES only
+SIGNED_TYPE = messages.PolicyWeights   # only what an edge loads and runs is signed:
+SIGNED_TYPES = (messages.PolicyWeights, messages.PolicyDelta)   # full weights and their deltas
 ENVELOPE = struct.Struct("<4sHBBIIII")
 ENVELOPE_SIZE = ENVELOPE.size  # 24
 CRC_OFFSET = 20               # the crc covers envelope bytes [0, 20) and then the payload
@@ -176,7 +177,7 @@ def _open_envelope(data: memoryview, expect):
     if expect is not None and cls is not expect:
         raise ProtocolError("kind", f"got {cls.__name__} ({kind}), expected {expect.__name__} "
                                     f"({KINDS[expect]})")
-    if flags != FLAG_ZSTD and not (flags == SIGNED_FLAGS and cls is SIGNED_TYPE):
+    if flags != FLAG_ZSTD and not (flags == SIGNED_FLAGS and cls in SIGNED_TYPES):
         raise ProtocolError("flags", _flags_problem(flags, cls))
     if body_len > MAX_BODY_BYTES:
         raise ProtocolError("body_len", f"{body_len} exceeds MAX_BODY_BYTES {MAX_BODY_BYTES}")
@@ -194,13 +195,18 @@ def _length_problem(payload_len: int, size: int, flags: int) -> str:
     return f"declares {payload_len} bytes but {follow} follow the envelope (truncated or trailing data)"
 
 
+def signed_kinds_note() -> str:
+    """The kinds besides PolicyWeights that may be signed, for error messages."""
+    return " and ".join(f"{t.__name__} ({KINDS[t]})" for t in SIGNED_TYPES if t is not SIGNED_TYPE)
+
+
 def _flags_problem(flags: int, cls) -> str:
     signed = SIGNED_TYPE.__name__
     if flags == SIGNED_FLAGS:
         return (f"0x{flags:02x} (signed) is allowed only for {signed} ({KINDS[SIGNED_TYPE]}), "
-                f"not {cls.__name__} ({KINDS[cls]})")
+                f"not {cls.__name__} ({KINDS[cls]}) (and for {signed_kinds_note()}, its delta)")
     return (f"0x{flags:02x}, version {VERSION} allows 0x{FLAG_ZSTD:02x} "
-            f"(and 0x{SIGNED_FLAGS:02x}, signed, for {signed})")
+            f"(and 0x{SIGNED_FLAGS:02x}, signed, for {signed} and {signed_kinds_note()})")
 
 
 def _decompress(payload: memoryview, body_len: int) -> bytes:

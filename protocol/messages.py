@@ -36,6 +36,12 @@ MAX_NAME_LEN = 256           # tensor, counter and fingerprint names
 MAX_REASON_LEN = 1_024       # Ack.reason
 WEIGHT_DTYPES = ("float16", "float32", "int8")   # PolicyWeights.dtype: the scheme of its tensors
 SCALE_SUFFIX = ":scale"      # int8 scheme: tensor "<name>:scale" (float32, one per row) dequantizes "<name>"
+DELTA_DTYPES = ("float16", "float32")            # PolicyDelta.dtype: the tensors an edge holds and gets
+STEP_SUFFIX = ":step"        # PolicyDelta: "<name>:step" (float32 scalar) is the step of quantized "<name>"
+LOSSLESS_DTYPES = {"float16": np.dtype(np.uint16), "float32": np.dtype(np.uint32)}   # bit-pattern differences
+NIBBLES = np.dtype(np.uint8)  # quantized, two 4-bit steps per byte: q = nibble - 8, low nibble first
+QUANT_DTYPES = (NIBBLES, np.dtype(np.int8), np.dtype(np.int16))                      # steps of "<name>:step"
+CHECKSUM_LEN = 64            # PolicyDelta.checksum: lowercase hex sha256 (protocol/delta.py tensor_digest)
 ACK_STATUSES = ("stored", "duplicate", "rejected")
 
 
@@ -97,6 +103,30 @@ class PolicyWeights(Message):
     updates: int
     env_steps: int
     tensors: dict                # name -> np.ndarray of `dtype` (int8: plus scales and float16 vectors)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicyDelta(Message):
+    """Downlink: version `version` as its difference from `base_version`, which the edge must hold
+    exactly; `checksum` is the sha256 of the tensors it must end up with (protocol/delta.py)."""
+    run_id: str
+    version: int
+    base_version: int            # < version
+    fingerprint: str
+    dtype: str                   # "float16" | "float32": the held tensors, before and after
+    updates: int
+    env_steps: int
+    checksum: str                # tensor_digest of the result, 64 lowercase hex digits
+    tensors: dict                # name -> uint16/uint32 bit-pattern difference, or uint8 (4-bit) / int8 / int16
+                                 # steps with a float32 "<name>:step"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class WeightsQuery(Message):
+    """Edge -> cloud, the payload of a `weights/latest` query: the version this edge holds."""
+    run_id: str
+    edge_id: str
+    held_version: int            # -1: none usable, answer a full PolicyWeights
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -249,6 +279,19 @@ class ArrayMap:
         return dict(value)
 
 
+class Hex:
+    """A str of exactly ``length`` lowercase hexadecimal digits (a digest)."""
+
+    def __init__(self, length):
+        self.length = length
+
+    def check(self, field, value, dims):
+        if (not isinstance(value, str) or len(value) != self.length
+                or any(c not in "0123456789abcdef" for c in value)):
+            raise ProtocolError(field, f"{short(value)} is not {self.length} lowercase hex digits")
+        return str(value)
+
+
 class FloatMap:
     """name -> float64; non-finite values allowed (a stats message must be able to report NaN)."""
 
@@ -366,6 +409,13 @@ SPECS = {
         ("dtype", Choice(WEIGHT_DTYPES)), ("updates", Int(0, MAX_INT)),
         ("env_steps", Int(0, MAX_INT)), ("tensors", ArrayMap(WEIGHT_DTYPES)),
     ),
+    PolicyDelta: (
+        _RUN, ("version", Int(1, MAX_INT)), ("base_version", Int(0, MAX_INT)),
+        ("fingerprint", Text(MAX_NAME_LEN, 1, printable=True)), ("dtype", Choice(DELTA_DTYPES)),
+        ("updates", Int(0, MAX_INT)), ("env_steps", Int(0, MAX_INT)), ("checksum", Hex(CHECKSUM_LEN)),
+        ("tensors", ArrayMap((*LOSSLESS_DTYPES.values(), *QUANT_DTYPES, np.float32))),
+    ),
+    WeightsQuery: (_RUN, _EDGE, ("held_version", Int(-1, MAX_INT))),
     Ack: (
         _RUN, ("episode_id", Id()), ("chunk_index", Int(0, MAX_CHUNKS - 1)),
         ("status", Choice(ACK_STATUSES)), ("reason", Text(MAX_REASON_LEN)),
@@ -384,7 +434,7 @@ SPECS = {
 }
 # The message kind byte of the envelope. Never renumber: add new kinds at the end.
 KINDS = {EpisodeChunk: 1, PolicyWeights: 2, Ack: 3, EdgeStats: 4, CloudStats: 5, EvalRequest: 6,
-         EvalResult: 7}
+         EvalResult: 7, PolicyDelta: 8, WeightsQuery: 9}
 TYPES = {code: cls for cls, code in KINDS.items()}
 
 
@@ -442,7 +492,35 @@ def _check_weights(m: PolicyWeights, dims):
                                        "tensors of 2+ dims are int8, others float16")
 
 
-_CROSS_CHECKS = {EpisodeChunk: _check_chunk, PolicyWeights: _check_weights}
+def _check_delta(m: PolicyDelta, dims):
+    """base_version < version. Each entry: a bit-pattern difference (uint16 for float16, uint32 for
+    float32), or steps (uint8: two 4-bit steps per byte, 1 dimension; int8; int16) with a float32
+    scalar "<name>:step" > 0; a step entry belongs to such a tensor; nothing else. Whether the names and shapes are the base's is checked where
+    the base is known (protocol/delta.py apply_delta)."""
+    if m.base_version >= m.version:
+        raise ProtocolError("PolicyDelta.base_version", f"{m.base_version} is not below version {m.version}")
+    field, lossless = "PolicyDelta.tensors", LOSSLESS_DTYPES[m.dtype]
+    for tensor_name, array in m.tensors.items():
+        where = f"{field}[{tensor_name!r}]"
+        if tensor_name.endswith(STEP_SUFFIX):
+            base = m.tensors.get(tensor_name[:-len(STEP_SUFFIX)])
+            if base is None or base.dtype not in QUANT_DTYPES:
+                raise ProtocolError(where, "a step without its uint8/int8/int16 tensor")
+            if array.dtype != np.float32 or array.shape != ():
+                raise ProtocolError(where, f"{array.dtype} {short(array.shape)}, expected a float32 scalar ()")
+            if not array > 0:
+                raise ProtocolError(where, f"the step must be > 0, got {float(array)!r}")
+        elif array.dtype in QUANT_DTYPES:
+            if tensor_name + STEP_SUFFIX not in m.tensors:
+                raise ProtocolError(where, f"{array.dtype} steps without {tensor_name + STEP_SUFFIX!r}")
+            if array.dtype == NIBBLES and array.ndim != 1:
+                raise ProtocolError(where, f"packed 4-bit steps of shape {short(array.shape)}: expected 1 dimension")
+        elif array.dtype != lossless:
+            raise ProtocolError(where, f"{array.dtype} in a {m.dtype} delta: expected {lossless} (bit-pattern "
+                                       "difference) or uint8/int8/int16 with a step")
+
+
+_CROSS_CHECKS = {EpisodeChunk: _check_chunk, PolicyWeights: _check_weights, PolicyDelta: _check_delta}
 
 
 def validate(msg) -> dict:

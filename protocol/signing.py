@@ -1,5 +1,5 @@
-"""Ed25519 signatures on PolicyWeights: an edge that holds the cloud's verify key runs only weights
-the cloud signed (protocol/README.md, "Signatures").
+"""Ed25519 signatures on PolicyWeights and PolicyDelta: an edge that holds the cloud's verify key
+runs only weights the cloud signed (protocol/README.md, "Signatures").
 
     signed = Signer(load_signing_key("weights.key")).sign(encode(weights))   # cloud, before publishing
     Verifier(load_verify_key("weights.pub")).verify(data)                     # edge, before decode()
@@ -18,7 +18,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from . import codec
-from .codec import ENVELOPE, ENVELOPE_SIZE, FLAG_SIGNED, SIGNATURE_SIZE, SIGNED_TYPE
+from .codec import ENVELOPE, ENVELOPE_SIZE, FLAG_SIGNED, SIGNATURE_SIZE, SIGNED_TYPE, SIGNED_TYPES
 from .errors import ProtocolError
 from .messages import KINDS, TYPES
 
@@ -133,16 +133,17 @@ class Signer:
         return self._id
 
     def sign(self, data) -> bytes:
-        """``data``: an encoded, unsigned PolicyWeights (flags 0x01). Returns it with flags 0x03,
+        """``data``: an encoded, unsigned PolicyWeights or PolicyDelta (flags 0x01). Returns it with flags 0x03,
         the crc recomputed and the signature appended. ProtocolError if it is anything else."""
         view = codec.byte_view(data)
         codec.decode(view)   # a signature vouches for the message: never sign bytes an edge would refuse
         _, _, kind, flags, _, body_len, header_len, _ = ENVELOPE.unpack_from(view)
         if flags & FLAG_SIGNED:
             raise ProtocolError("flags", f"0x{flags:02x}: the message is signed already")
-        if TYPES[kind] is not SIGNED_TYPE:
+        if TYPES[kind] not in SIGNED_TYPES:
             raise ProtocolError("flags", f"only {SIGNED_TYPE.__name__} ({KINDS[SIGNED_TYPE]}) is signed, "
-                                         f"not {TYPES[kind].__name__} ({kind})")
+                                         f"not {TYPES[kind].__name__} ({kind}) (and "
+                                         f"{codec.signed_kinds_note()}, its delta)")
         payload = view[ENVELOPE_SIZE:]
         signed = codec.pack_envelope(kind, flags | FLAG_SIGNED, body_len, header_len, payload)
         return signed + self._key.sign(signed)

@@ -73,8 +73,9 @@ def test_batches_from_worker_processes_are_padded_windows_and_counters_follow_th
             assert batch is not None
             check_batch(batch)
         fill(store, range(2, 4))                            # the ingest workers keep writing
-        assert wait_for(lambda: source.counters()["episodes"] == 4)
-        assert source.counters()["policy_steps_added"] == 4 * (STEPS - 1)
+        # every chunk, not only each episode's first (a worker may sync between two puts)
+        assert wait_for(lambda: source.counters()["policy_steps_added"] == 4 * (STEPS - 1))
+        assert source.counters()["episodes"] == 4
         seen = set()
         for _ in range(40):
             batch = source.get(timeout=30)

@@ -116,3 +116,42 @@ def test_act_gradient_routing_through_the_real_world_model():
                  "policy.rssm.obs_out.weight", "policy.rssm.obs_dist.weight"):
         assert must in world, must
     assert not any(n.startswith(("policy.rssm.img_out", "policy.rssm.img_dist")) for n in world)  # prior head is off h's path
+
+
+def test_sum_reduction_is_the_mean_times_each_terms_count():
+    """agent.act.reduction=sum: the paper's literal sums of Eqs. 4 and 6, term by term."""
+    rng = np.random.default_rng(1)
+    B, T, n, m, k = 3, 6, 2, 5, 4
+    action = torch.tensor(rng.uniform(-1, 1, (B, T, n)).astype(np.float32))
+    deter = torch.tensor(rng.normal(size=(B, T, m)).astype(np.float32))
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_first[2, 4] = True
+    cA, cT = torch.tensor(rng.normal(size=(k, n))), torch.tensor(rng.normal(size=(k, m)))
+    pairs = transition_pairs(action, deter, is_first)
+    mean = act_losses(cA, cT, *pairs)
+    total = act_losses(cA, cT, *pairs, reduction="sum")
+    N = B * (T - 1) - 1
+    counts = {"act_pull": N, "act_push": k * (k - 1) / 2, "act_t_proto": k * N, "act_t_model": N}
+    for key, count in counts.items():
+        assert total[key].item() == pytest.approx(mean[key].item() * count, rel=1e-5), key
+    assert total["act_action"].item() == pytest.approx(total["act_pull"].item() - total["act_push"].item(), rel=1e-6)
+    assert total["act_transition"].item() == pytest.approx(
+        total["act_t_proto"].item() + total["act_t_model"].item(), rel=1e-6)
+    hand = _hand(cA.numpy(), cT.numpy(), action.numpy(), deter.numpy(), is_first.numpy())
+    assert total["act_t_model"].item() == pytest.approx(hand["act_t_model"] * N, rel=1e-5)
+    with pytest.raises(ValueError, match="agent.act.reduction"):
+        act_losses(cA, cT, *pairs, reduction="avg")
+
+
+def test_the_learner_uses_the_configured_reduction():
+    out = {}
+    for reduction in ("mean", "sum"):
+        cfg = load_config("debug", overrides=[f"agent.act.reduction={reduction}"])
+        learner = Learner.of(cfg, 2, "cpu", seed=0)
+        batch = _batch(cfg, 2)
+        batch["reward"] = torch.zeros(cfg.train.batch, cfg.train.length)
+        out[reduction] = learner.update(batch)
+    N = 2 * cfg.train.batch * (cfg.train.length - 1)          # both views' pairs
+    assert out["sum"]["act_t_model"] == pytest.approx(out["mean"]["act_t_model"] * N, rel=1e-4)
+    assert out["sum"]["kl_loss"] == pytest.approx(out["mean"]["kl_loss"], rel=1e-5)   # the same first update

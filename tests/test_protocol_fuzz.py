@@ -1,6 +1,7 @@
-"""Property tests: random valid messages round trip exactly; random and mutated bytes only ever
-raise ProtocolError (or, where a mutation keeps the message valid, decode to a valid message); a
-map with a repeated key is always refused; a mutated signed message never verifies."""
+"""Property tests: random valid messages (PolicyDelta and WeightsQuery included) round trip exactly;
+random and mutated bytes only ever raise ProtocolError (or, where a mutation keeps the message
+valid, decode to a valid message); a map with a repeated key is always refused; a mutated signed
+message (full weights or a delta) never verifies."""
 import os
 import struct
 import zlib
@@ -13,7 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from selfdreamer.protocol import (Ack, CloudStats, EdgeStats, EpisodeChunk, EvalRequest, EvalResult,
-                                  PolicyWeights, ProtocolError, decode, encode)
+                                  PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode, encode)
 from selfdreamer.protocol import codec, signing
 from selfdreamer.protocol.masking import kept_steps
 
@@ -74,12 +75,35 @@ def weights(draw):
     return PolicyWeights(draw(ids), draw(ints), draw(names), dtype, draw(ints), draw(ints), tensors)
 
 
+@st.composite
+def deltas(draw):
+    """PolicyDelta: per tensor, a bit-pattern difference (uint16 / uint32) or uint8 (4-bit) /
+    int8 / int16 steps with their positive float32 "<name>:step"."""
+    dtype = draw(st.sampled_from(["float16", "float32"]))
+    lossless = np.uint16 if dtype == "float16" else np.uint32
+    tensors = {}
+    for name in draw(st.lists(names.filter(lambda n: not n.endswith(":step")), max_size=4, unique=True)):
+        shape = draw(st.lists(st.integers(0, 4), max_size=3).map(tuple))
+        kind = draw(st.sampled_from(["lossless", "nibbles", "int8", "int16"]))
+        if kind == "lossless":
+            tensors[name] = draw(hnp.arrays(lossless, shape))
+        elif kind == "nibbles":     # two 4-bit steps per byte: a flat uint8 array
+            tensors[name] = draw(hnp.arrays(np.uint8, st.integers(0, 6)))
+            tensors[name + ":step"] = np.array(draw(st.floats(2.0 ** -30, 1.0, width=32)), np.float32)
+        else:
+            tensors[name] = draw(hnp.arrays(np.int8 if kind == "int8" else np.int16, shape))
+            tensors[name + ":step"] = np.array(draw(st.floats(2.0 ** -30, 1.0, width=32)), np.float32)
+    version = draw(st.integers(1, 2**63 - 1))
+    return PolicyDelta(draw(ids), version, draw(st.integers(0, version - 1)), draw(names), dtype, draw(ints),
+                       draw(ints), draw(st.from_regex(r"[0-9a-f]{64}", fullmatch=True)), tensors)
+
+
 rows = st.lists(st.tuples(ints, st.floats(allow_nan=False, allow_infinity=False), versions,
                           st.integers(0, 1)).map(list), max_size=5)
 float_maps = st.dictionaries(names, any_float, max_size=5)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 messages = st.one_of(
-    chunks(), weights(),
+    chunks(), weights(), deltas(), st.builds(WeightsQuery, ids, ids, versions),
     st.builds(Ack, ids, ids, st.integers(0, 99_999), st.sampled_from(["stored", "duplicate", "rejected"]),
               st.text(max_size=40)),
     st.builds(EdgeStats, ids, ids, finite, float_maps, rows),
@@ -90,7 +114,7 @@ messages = st.one_of(
 )
 
 
-signed_weights = weights().map(lambda w: SIGNER.sign(encode(w)))
+signed_weights = st.one_of(weights(), deltas()).map(lambda w: SIGNER.sign(encode(w)))
 
 
 def decodes_or_refuses(data: bytes):
@@ -123,7 +147,7 @@ def test_random_bytes_raise_protocol_error(data):
 
 
 @MANY
-@given(st.integers(1, 7), st.binary(max_size=300))
+@given(st.integers(1, 9), st.binary(max_size=300))
 def test_random_bytes_behind_a_valid_looking_envelope_raise_protocol_error(kind, junk):
     # a correct magic/version/crc gets random bytes past the checksum to zstd and msgpack
     assert decodes_or_refuses(codec.pack_envelope(kind, codec.FLAG_ZSTD, len(junk) + 8, 4, junk)) is None
@@ -276,12 +300,12 @@ def test_repeated_map_key_anywhere_is_refused(msg, data):
 
 # ---------------------------------------------------------------- signed PolicyWeights
 @FEW
-@given(weights())
+@given(st.one_of(weights(), deltas()))
 def test_signed_weights_verify_and_decode_as_the_unsigned_message(msg):
     signed = SIGNER.sign(encode(msg))
     VERIFIER.verify(signed)
     assert signing.is_signed(signed) and len(signed) == len(encode(msg)) + codec.SIGNATURE_SIZE
-    assert decode(signed, expect=PolicyWeights) == msg
+    assert decode(signed, expect=type(msg)) == msg
 
 
 def _refix_crc(data: bytes) -> bytes:

@@ -135,7 +135,7 @@ def test_memory_held_scales_with_one_over_p():
     for period in (1, 2, 3):
         chunks = [c for e in range(4) for c in synthetic_episode(e, 61, period, chunk_steps=20, size=64)]
         tracemalloc.start()
-        replay = Replay()
+        replay = Replay(compressed=False)              # decoded frames (test_replay_memory: compressed)
         for c in chunks:
             replay.add(c)
         traced[period] = tracemalloc.get_traced_memory()[0]     # what the replay really allocated
@@ -155,9 +155,10 @@ def test_eval_chunks_are_stored_but_never_sampled_and_rebuild_from_store(tmp_pat
     replay = Replay()
     for e, is_eval in [(0, False), (1, True), (2, False)]:
         for c in synthetic_episode(e, 15, 2, chunk_steps=6, eval=is_eval):
-            status = store.put(c, encode(c))
+            data = encode(c)
+            status = store.put(c, data)
             assert status == "stored"
-            assert replay.add(c) is not is_eval
+            assert replay.add(c, data) is not is_eval          # held as received, as a rebuild holds it
     assert store.counters()["eval_chunks"] == 3
     assert sorted(replay.episode_ids()) == ["edge0-ep0", "edge0-ep2"]
     assert replay.counters()["eval_skipped"] == 3

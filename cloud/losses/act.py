@@ -13,9 +13,11 @@ R^m (m = deter dim), both initialised N(0, 1); pair i couples c^A_i with c^T_i.
   Eq. 4   J_A = sum_i sum_{a in S^A_i} -D_C(c^A_i, a) + sum_{i<j} D_C(c^A_i, c^A_j)
   Eq. 5   S^T_i = {t_p : a_p in S^A_i}
   Eq. 6   J_T = sum_i sum_{(a,t)} -sg(S_C(c^A_i, a)) D_C(c^T_i, sg(t)) + sum_i sum_{t in S^T_i} -D_C(sg(c^T_i), t)
-Losses are -J, with every sum turned into a mean over its terms (cloud/losses/README.md):
+Losses are -J. With reduction "mean" (the default, agent.act.reduction) every sum is turned into
+a mean over its terms (cloud/losses/README.md); with "sum" they are the paper's literal sums:
   loss_A = mean_p D_C(c^A_{sigma(p)}, a_p)  -  mean_{i<j} D_C(c^A_i, c^A_j)
   loss_T = mean_{i,p} sg(S_C(c^A_i, a_p)) D_C(c^T_i, sg(t_p))  +  mean_p D_C(sg(c^T_{sigma(p)}), t_p)
+  (sum: each mean times its number of terms, N valid pairs, k(k-1)/2 prototype pairs, k N.)
 Gradient routing: loss_A reaches c^A only (actions are data). The first term of loss_T reaches
 c^T only (S_C and t are stopped); the second reaches the world model only, through t (both h_{i+1}
 and h_i), never c^T. The hard assignment sigma carries no gradient.
@@ -41,21 +43,32 @@ def transition_pairs(action: torch.Tensor, deter: torch.Tensor, is_first: torch.
     return a, t, mask
 
 
+REDUCTIONS = ("mean", "sum")
+
+
 def act_losses(action_protos: torch.Tensor, transition_protos: torch.Tensor, actions: torch.Tensor,
-               transitions: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
-    """-J_A and -J_T (as means) for N pairs; mask (N,) is 1 for a valid pair, 0 to drop it."""
+               transitions: torch.Tensor, mask: torch.Tensor, reduction: str = "mean"
+               ) -> dict[str, torch.Tensor]:
+    """-J_A and -J_T for N pairs; mask (N,) is 1 for a valid pair, 0 to drop it. `reduction`:
+    "mean" divides each sum of Eqs. 4 and 6 by its number of terms, "sum" keeps the sums."""
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"agent.act.reduction: {reduction!r} is not a choice (allowed: {', '.join(REDUCTIONS)})")
     with torch.autocast(actions.device.type, enabled=False):
         k = action_protos.shape[0]
         n_valid = mask.sum().clamp(min=1.0)
+        # divisors of the pull, push, t_proto and t_model sums: their term counts, or 1 for "sum"
+        mean = reduction == "mean"
+        n_pull, n_push = (n_valid, k * (k - 1) / 2) if mean else (1.0, 1.0)
+        n_t_proto, n_t_model = (n_valid * k, n_valid) if mean else (1.0, 1.0)
         ca = l2_normalize(action_protos.float())                       # (k, n)
         sim_a = l2_normalize(actions.detach().float()) @ ca.t()        # (N, k) S_C(a_p, c^A_i); actions are data
         assign = sim_a.detach().argmax(-1)                             # Eq. 3 (ties: lowest i)
         one_hot = F.one_hot(assign, k).float() * mask[:, None]         # (N, k) membership in S^A_i
 
-        pull = ((1.0 - sim_a) * one_hot).sum() / n_valid               # mean_p D_C(c^A_sigma(p), a_p)
+        pull = ((1.0 - sim_a) * one_hot).sum() / n_pull                # mean_p D_C(c^A_sigma(p), a_p)
         if k > 1:
             dist_a = 1.0 - ca @ ca.t()
-            push = (dist_a.sum() - dist_a.diagonal().sum()) / (k * (k - 1))   # mean_{i<j} D_C
+            push = (dist_a.sum() - dist_a.diagonal().sum()) / 2 / n_push    # mean_{i<j} D_C
         else:
             push = torch.zeros((), device=actions.device)
         loss_a = pull - push
@@ -63,9 +76,9 @@ def act_losses(action_protos: torch.Tensor, transition_protos: torch.Tensor, act
         ct = l2_normalize(transition_protos.float())                   # (k, m)
         t_hat = l2_normalize(transitions.float())                      # (N, m)
         dist_t_proto = 1.0 - t_hat.detach() @ ct.t()                   # D_C(c^T_i, sg(t_p)), (N, k)
-        t_proto = (sim_a.detach() * dist_t_proto * mask[:, None]).sum() / (n_valid * k)
+        t_proto = (sim_a.detach() * dist_t_proto * mask[:, None]).sum() / n_t_proto
         ct_assigned = one_hot @ ct.detach()                            # sg(c^T_sigma(p)) (zero if masked)
-        t_model = ((1.0 - (t_hat * ct_assigned).sum(-1)) * mask).sum() / n_valid
+        t_model = ((1.0 - (t_hat * ct_assigned).sum(-1)) * mask).sum() / n_t_model
         loss_t = t_proto + t_model
         # the terms keep their graphs so tests can check each one's gradient routing
         return {"act_action": loss_a, "act_transition": loss_t, "act_pull": pull, "act_push": push,
@@ -81,6 +94,7 @@ class DualPrototypes(nn.Module):
         self.action = nn.Parameter(torch.randn(num_prototypes, action_dim))     # c^A
         self.transition = nn.Parameter(torch.randn(num_prototypes, deter))      # c^T
 
-    def forward(self, action: torch.Tensor, deter: torch.Tensor, is_first: torch.Tensor
-                ) -> dict[str, torch.Tensor]:
-        return act_losses(self.action, self.transition, *transition_pairs(action, deter, is_first))
+    def forward(self, action: torch.Tensor, deter: torch.Tensor, is_first: torch.Tensor,
+                reduction: str = "mean") -> dict[str, torch.Tensor]:
+        return act_losses(self.action, self.transition, *transition_pairs(action, deter, is_first),
+                          reduction=reduction)

@@ -2,6 +2,12 @@
 from dataclasses import dataclass, field
 
 ALGOS = ("selfdreamer", "dreamerpro", "dreamer", "tpc")
+ACT_REDUCTIONS = ("mean", "sum")
+
+
+def _refuse(key: str, message: str):
+    from .schema import ConfigError            # schema imports this module
+    raise ConfigError(f"{key}: {message}")
 
 
 @dataclass(frozen=True)
@@ -20,9 +26,18 @@ class ProtoConfig:                     # DreamerPro's SwAV-style prototypes (ref
 @dataclass(frozen=True)
 class ActConfig:                       # SelfDreamer's action-transition dual prototypes (Eqs. 3-6)
     num_prototypes: int = 16           # k (the paper does not give it; see cloud/losses/README.md)
-    scale_action: float = 1.0          # weight of -J_A (its sums taken as means)
-    scale_transition: float = 1.0      # weight of -J_T (its sums taken as means)
+    scale_action: float = 1.0          # weight of -J_A
+    scale_transition: float = 1.0      # weight of -J_T
     lr: float = 0.0                    # Adam lr of both prototype sets; 0 = optim.model_lr
+    # "mean": each sum of Eqs. 4 and 6 divided by its number of terms (O(1), like the KL and reward
+    # means); "sum": the paper's literal sums, e.g. J_T's world-model term N = 2B(T-1) = 5000 times
+    # its mean at the paper's batch (cloud/losses/README.md; selfdreamer-bench loss-scale)
+    reduction: str = "mean"
+
+    def __post_init__(self):
+        if self.reduction not in ACT_REDUCTIONS:
+            _refuse("agent.act.reduction", f"{self.reduction!r} is not a choice "
+                                           f"(allowed: {', '.join(ACT_REDUCTIONS)})")
 
 
 @dataclass(frozen=True)
@@ -73,6 +88,9 @@ class BehaviorConfig:
 @dataclass(frozen=True)
 class AgentConfig:
     algo: str = "selfdreamer"
+    # true: at a masked step (frame padded, batch key "kept" False) the RSSM's posterior is its
+    # prior, so a padded frame updates nothing (common/rssm.py observe); false: Algorithm 1 as is
+    mask_aware: bool = False
     proto: ProtoConfig = field(default_factory=ProtoConfig)
     act: ActConfig = field(default_factory=ActConfig)
     kl: KLConfig = field(default_factory=KLConfig)
@@ -80,3 +98,9 @@ class AgentConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss_scales: LossScales = field(default_factory=LossScales)
     behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
+
+    def __post_init__(self):
+        if self.mask_aware and self.algo == "tpc":
+            _refuse("agent.mask_aware", "true with agent.algo 'tpc' (allowed: false; TPC's losses score "
+                                        "the posterior against the prior at every step, and mask_aware "
+                                        "makes the two equal at masked steps)")

@@ -10,7 +10,8 @@ from typing import Any, Iterable
 
 import yaml
 
-from .presets import DEFAULT_PRESET, PRESETS
+from .agent import AgentConfig
+from .presets import ALGO_PRESETS, DEFAULT_PRESET, PRESETS
 from .schema import Config, ConfigError
 from .validate import validate
 
@@ -120,8 +121,9 @@ def config_from_dict(values: dict) -> Config:
 
 def load_config(preset: str | None = None, file: str | os.PathLike | None = None,
                 overrides: Iterable[str] = (), values: dict | None = None) -> Config:
-    """Preset, then the YAML file, then typed `values` ({"env.task": "walker_run", ...} or nested),
-    then `section.key=value` strings; validated (validate.py) and frozen.
+    """Preset, its layer for the run's agent.algo (presets.py ALGO_PRESETS), then the YAML file,
+    then typed `values` ({"env.task": "walker_run", ...} or nested), then `section.key=value`
+    strings; validated (validate.py) and frozen.
 
     A file may name its preset (`preset: small`); naming another with `preset=` is refused rather
     than letting one silently win. Neither: DEFAULT_PRESET."""
@@ -136,7 +138,7 @@ def load_config(preset: str | None = None, file: str | os.PathLike | None = None
     preset = DEFAULT_PRESET if preset is None else preset
     if preset not in PRESETS:
         raise ConfigError(f"preset: unknown preset {preset!r} (allowed: {', '.join(PRESETS)})")
-    tree = _merge(_merge(PRESETS[preset], tree), {"preset": preset})
+    tree = _merge(tree, {"preset": preset})                # what the user gave, over the preset below
     for key, value in (values or {}).items():
         tree = _set_path(tree, key, value) if "." in key else _merge(tree, {key: value})
     for item in overrides:
@@ -144,10 +146,23 @@ def load_config(preset: str | None = None, file: str | os.PathLike | None = None
             raise ConfigError(f"--set {item!r}: expected section.key=value")
         key, raw = item.split("=", 1)
         tree = _set_path(tree, key.strip(), raw)
+    tree = _merge(preset_tree(preset, _algo_of(_merge(PRESETS[preset], tree))), tree)
     tree = _derived_defaults(tree)
     cfg = config_from_dict(tree)
     validate(cfg)
     return cfg
+
+
+def preset_tree(preset: str, algo: str) -> dict:
+    """The preset's tree with its layer for `algo` over it (presets.py ALGO_PRESETS): e.g. the
+    paper preset's batch is 150 x 50 for tpc and 50 x 51 for selfdreamer."""
+    return _merge(PRESETS[preset], ALGO_PRESETS.get(preset, {}).get(algo, {}))
+
+
+def _algo_of(tree: dict) -> str:
+    agent = tree.get("agent")
+    algo = agent.get("algo", AgentConfig.algo) if isinstance(agent, dict) else AgentConfig.algo
+    return algo if isinstance(algo, str) else AgentConfig.algo     # a wrong type is refused later
 
 
 def read_yaml(file) -> dict:
@@ -194,6 +209,11 @@ def save_config(cfg: Config, path: str | os.PathLike) -> None:
     path = os.fspath(path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        yaml.safe_dump(json.loads(json.dumps(config_to_dict(cfg))), fh, sort_keys=False)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            yaml.safe_dump(json.loads(json.dumps(config_to_dict(cfg))), fh, sort_keys=False)
+        os.replace(tmp, path)
+    except BaseException:                 # a full disk: leave no partial file behind
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

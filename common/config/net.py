@@ -1,4 +1,5 @@
 """Transport, edge and cloud process settings."""
+import math
 from dataclasses import dataclass
 
 
@@ -28,7 +29,7 @@ class EdgeConfig:
     server: str = "tcp/127.0.0.1:7447"
     episodes: int = 0                          # 0: run until stopped
     outbox: str = ""                           # empty: <tmp>/selfdreamer-outbox-<run_id>-<edge_id>
-    outbox_max_bytes: int = 512 << 20
+    outbox_max_bytes: int = 512 << 20          # upper bound: the outbox uses min(this, what its disk holds at start)
     chunk_steps: int = 501                     # steps per chunk (an episode has 501 with the reset)
     in_flight: int = 4
     ack_timeout_s: float = 10.0
@@ -50,6 +51,11 @@ class CloudConfig:
     publish_every: int = 100                   # at least this many updates between weight publishes
     downlink_budget: float = 1.0               # per edge: weights bytes sent <= this x chunk bytes received
     weights_dtype: str = "float16"             # float16, float32 or int8 (per-row scales) on the wire
+    # weights as a delta against the version the edges hold (cloud/publisher.py): off (always full),
+    # lossless (exact bit-pattern difference) or quantized (within weights_quant_tol x rms, error feedback)
+    weights_delta: str = "quantized"
+    weights_quant_tol: float = 0.02            # quantized: |edge - cloud| <= this x rms of each tensor (+ 1 ulp)
+    weights_history_bytes: int = 64 << 20      # published versions kept as delta bases (paper: ~11 at float16)
     stats_every_s: float = 2.0
     max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
     ingest_queue: int = 256                    # queries waiting for a worker; beyond that: `busy`
@@ -64,6 +70,27 @@ class CloudConfig:
     keep_checkpoints: int = 2                  # checkpoints kept (checkpoint.pt, checkpoint.1.pt, ...); >= 1
     deadline_s: float = 0.0                    # stop after this long (0 = run until train.steps or a signal)
     accept_periods: tuple[int, ...] = ()       # mask periods P whose chunks ingest accepts (empty = any)
+    # free bytes kept on the logdir's filesystem; below them ingest answers `busy: storage full`.
+    # "auto" = the newest checkpoint's size (before the first: the model's estimate) + 64 MiB,
+    # "0" = no watermark, N = N bytes (a string, like train.replay_capacity: parse_min_free_bytes)
+    min_free_bytes: str = "auto"
+
+
+AUTO = "auto"
+WEIGHT_DELTAS = ("off", "lossless", "quantized")   # cloud.weights_delta
+
+
+def parse_min_free_bytes(value) -> int | str:
+    """cloud.min_free_bytes: AUTO, or the bytes to keep free (0 = none). ValueError says what is accepted."""
+    if isinstance(value, str) and value.strip().lower() == AUTO:
+        return AUTO
+    try:
+        number = float(str(value).strip()) if not isinstance(value, bool) else math.nan   # "5000", 1e9, 5000.0
+    except ValueError:
+        number = math.nan
+    if not number.is_integer() or number < 0:
+        raise ValueError(f"expected 'auto' or a number of bytes >= 0, got {value!r}")
+    return int(number)
 
 
 def session_kwargs(t: TransportConfig, identity=None) -> dict:

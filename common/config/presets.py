@@ -1,8 +1,15 @@
 """Named presets, as partial config trees merged over the dataclass defaults.
 
-- `paper`: the reference's DMC settings (DreamerPro, batch 50 x 51, 1M env steps). GPU work.
-- `small`: a CPU preset that learns an easy task on a 2-core machine within about an hour.
+- `paper`: the reference's DMC settings (1M env steps, P=2 unless env.mask_period says otherwise).
+  Its batch is per algorithm, as in the reference's three code bases (ALGO_PRESETS below):
+  selfdreamer and dreamerpro 50 x 51 (the extra step is the prototype losses' warm-up), dreamer
+  50 x 50, tpc 150 x 50 (TPC's negatives are the other sequences of the batch). GPU work.
+- `small`: a CPU preset that learns an easy task on a 2-core machine within about an hour
+  (16 x 32 for every algorithm).
 - `debug`: tests; milliseconds per update.
+
+A preset is the base layer; its per-algorithm layer for the run's `agent.algo` goes on top, then
+the config file, typed values and `--set`, so an explicit `train.batch` always wins (load.py).
 """
 
 DEFAULT_PRESET = "small"       # every program's default: it runs on a laptop CPU
@@ -49,3 +56,14 @@ PRESETS: dict[str, dict] = {
         "env": {"time_limit": 100},
     },
 }
+
+# Per-algorithm layers, merged over PRESETS[preset] for the run's agent.algo (missing: nothing).
+# Reference (notes section 6): DreamerPro/dreamerv2/configs.yaml dataset {batch: 50, length: 51},
+# Dreamer/ {batch: 50, length: 50}, TPC/ {batch: 150, length: 50} (run name tpc_batch_150).
+ALGO_PRESETS: dict[str, dict[str, dict]] = {
+    "paper": {
+        "dreamer": {"train": {"batch": 50, "length": 50}},
+        "tpc": {"train": {"batch": 150, "length": 50}},
+    },
+}
+

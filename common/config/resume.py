@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import logging
 import os
 import subprocess
 import tempfile
@@ -24,11 +25,12 @@ import yaml
 from .load import config_to_dict, load_config, read_yaml, save_config
 from .schema import Config, ConfigError
 
+log = logging.getLogger(__name__)
 CONFIG, HISTORY = "config.yaml", "config-history.yaml"
 # what a resumed run may change: where and how long it runs, not what it learns
 RESUMABLE = ("train.steps", "train.device", "train.threads", "train.precision", "train.compile",
              "train.log_every", "train.checkpoint_every", "train.eval_every", "train.eval_eps",
-             "train.replay_capacity", "cloud.*", "edge.*", "transport.*")
+             "train.replay_capacity", "train.replay_compressed", "cloud.*", "edge.*", "transport.*")
 FIXED = ("transport.run_id",)          # the store's chunks carry it
 
 
@@ -71,8 +73,7 @@ def open_run(logdir: str, fresh: Config, command: Command, *, program: str,
         os.rename(logdir, moved)
         print(f"{program}: --new-run: moved the previous run to {moved}", flush=True)
     if not os.path.exists(path):
-        os.makedirs(logdir, exist_ok=True)
-        save_config(fresh, path)
+        _save(fresh, logdir, path)
         _record(logdir, program, "new run", {})
         return fresh, False
     saved = load_config(file=path)
@@ -91,7 +92,7 @@ def open_run(logdir: str, fresh: Config, command: Command, *, program: str,
     if refused:
         raise ConfigError(_refusal(logdir, refused))
     if changed:
-        save_config(resumed, path)
+        _save(resumed, logdir, path)
     _record(logdir, program, "resume", changed)
     return resumed, True
 
@@ -126,7 +127,19 @@ def code_version() -> str:
     return version
 
 
+def _save(cfg: Config, logdir: str, path: str) -> None:
+    """The run's config is its truth: a run that cannot write it does not start (one line)."""
+    try:
+        os.makedirs(logdir, exist_ok=True)
+        save_config(cfg, path)
+    except OSError as exc:
+        raise ConfigError(f"--logdir {logdir}: cannot write the run's config {path}: "
+                          f"{exc.strerror or exc}") from None
+
+
 def _record(logdir: str, program: str, event: str, changed: dict) -> None:
+    """One entry in config-history.yaml. It is a record, not the run's state: a full disk skips it
+    with a warning naming the file, and the run goes on."""
     path = os.path.join(logdir, HISTORY)
     history = []
     if os.path.exists(path):
@@ -135,7 +148,13 @@ def _record(logdir: str, program: str, event: str, changed: dict) -> None:
     history.append({"time": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
                     "program": program, "event": event, "code_version": code_version(),
                     "changes": {k: [a, b] for k, (a, b) in json.loads(json.dumps(changed)).items()}})
-    fd, tmp = tempfile.mkstemp(dir=logdir, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        yaml.safe_dump(history, fh, sort_keys=False)
-    os.replace(tmp, path)
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=logdir, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            yaml.safe_dump(history, fh, sort_keys=False)
+        os.replace(tmp, path)
+    except OSError as exc:
+        if tmp and os.path.exists(tmp):
+            os.unlink(tmp)
+        log.warning("%s not updated (%s); the run goes on", path, exc.strerror or exc)

@@ -1,8 +1,15 @@
 """The training schedule, shared by the single-process loop and the distributed cloud.
 
 Counts follow the reference: `steps`, `prefill`, `eval_every` and `log_every` are env steps
-(simulator steps); `train_every` is in policy steps (env steps / action_repeat)."""
+(simulator steps); `train_every` is in policy steps (env steps / action_repeat).
+
+`replay_capacity` is a string so that it can say "auto" (YAML and --set integers are read as
+their digits): "auto" bounds the replay by the machine's memory (cloud/replay.py ReplayMemory),
+"0" holds every step, any other integer is the bound in steps held. `parse_replay_capacity`
+turns it into AUTO or an int."""
 from dataclasses import dataclass
+
+AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -23,5 +30,29 @@ class TrainConfig:
     device: str = "cpu"
     seed: int = 0
     threads: int = 0                   # torch CPU threads; 0 = torch's default
-    replay_capacity: int = 0           # steps held in memory (oldest episodes dropped; disk keeps all); 0 = all
+    # steps held in memory per replay copy (oldest episodes dropped; disk keeps all): "auto" = what
+    # fits in half the physical RAM (split over the batch workers), "0" = all, N = N steps
+    replay_capacity: str = AUTO
+    replay_compressed: bool = True     # keep frames as the wire's zstd bytes, decode them when sampling
     eval_seed: int = 1_000_000         # every eval: a fresh env seeded this, reset eval_eps times (same episodes)
+
+
+def parse_replay_capacity(value) -> int | str:
+    """AUTO, or the bound in steps (0 = unlimited). ValueError names what is accepted."""
+    if isinstance(value, bool):
+        raise ValueError(f"expected 'auto' or an integer >= 0, got {value!r}")
+    if isinstance(value, int):
+        steps = value
+    elif isinstance(value, str) and value.strip().lower() == AUTO:
+        return AUTO
+    else:
+        try:
+            number = float(str(value).strip())          # "5000", YAML's 1e6, a saved 5000.0
+        except ValueError:
+            number = float("nan")
+        if not number.is_integer():
+            raise ValueError(f"expected 'auto' or an integer >= 0, got {value!r}")
+        steps = int(number)
+    if steps < 0:
+        raise ValueError(f"expected 'auto' or an integer >= 0, got {value!r}")
+    return steps

@@ -11,8 +11,10 @@ import math
 import re
 
 from .agent import ALGOS
+from .net import WEIGHT_DELTAS, parse_min_free_bytes
 from .schema import Config, ConfigError
 from .tasks import check_task
+from .train import parse_replay_capacity
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu", "none")     # common/layers.py implements exactly these
 POSTERIORS = ("full", "embed")
@@ -38,7 +40,7 @@ _GE1 = [
 ]
 _GE0 = [
     "train.prefill", "train.pretrain", "train.eval_every", "train.seed", "train.threads",
-    "train.replay_capacity", "train.eval_seed", "agent.proto.warm_up", "agent.proto.freeze_iters",
+    "train.eval_seed", "agent.proto.warm_up", "agent.proto.freeze_iters",
     "agent.proto.aug_max_delta", "agent.act.scale_action", "agent.act.scale_transition", "agent.act.lr",
     "agent.kl.free", "agent.tpc.perturb_std", "agent.tpc.scale_tpc", "agent.tpc.scale_csc",
     "agent.tpc.scale_spc", "agent.optim.weight_decay", "agent.loss_scales.swav", "agent.loss_scales.temp",
@@ -106,6 +108,11 @@ def validate(cfg: Config) -> None:
         _number(key, get(cfg, key), 0, 1, low_ok=False)
     _number("train.length", cfg.train.length, 2, math.inf)
     _number("env.mask_period", cfg.env.mask_period, 1, MAX_PERIOD)
+    try:
+        parse_min_free_bytes(cfg.cloud.min_free_bytes)
+    except ValueError as exc:
+        raise ConfigError(f"cloud.min_free_bytes: {exc} (allowed: auto = the newest checkpoint's size + "
+                          "64 MiB, 0 = no watermark, N bytes)") from None
     for i, period in enumerate(cfg.cloud.accept_periods):
         _number(f"cloud.accept_periods[{i}]", period, 1, MAX_PERIOD)
     _number("env.camera", cfg.env.camera, -1, math.inf)
@@ -138,7 +145,14 @@ def validate(cfg: Config) -> None:
                           f"{cfg.agent.proto.warm_up} (the prototype losses drop the first warm_up steps)")
     _choice("env.render", cfg.env.render, RENDERS)
     _choice("train.precision", cfg.train.precision, PRECISIONS)
+    try:
+        parse_replay_capacity(cfg.train.replay_capacity)
+    except ValueError as exc:
+        raise ConfigError(f"train.replay_capacity: {exc} (allowed: auto, 0 = unlimited, N steps)") from None
     _choice("cloud.weights_dtype", cfg.cloud.weights_dtype, WEIGHT_DTYPES)
+    _choice("cloud.weights_delta", cfg.cloud.weights_delta, WEIGHT_DELTAS)
+    _number("cloud.weights_quant_tol", cfg.cloud.weights_quant_tol, 0, 1, low_ok=False)
+    _number("cloud.weights_history_bytes", cfg.cloud.weights_history_bytes, 0, math.inf)
     if not DEVICE_RE.fullmatch(cfg.train.device):
         raise ConfigError(f"train.device: {cfg.train.device!r} is not a device (allowed: cpu, cuda, cuda:N)")
     try:

@@ -237,6 +237,7 @@ class RunState:
         train = sorted(row for e in self.edges.values() for row in e.returns.values() if not row[3])
         evals = self._eval_curve()
         version = c.get("policy_version")
+        free = c.get("storage_free_bytes")
         lags = [version - e.counters["policy_version"] for e in self.edges.values()
                 if version is not None and "policy_version" in e.counters]
         return {
@@ -253,6 +254,10 @@ class RunState:
             "eval_return_std": evals[-1][2] if evals else None,
             "edges_alive": sum(1 for e in self.edges.values() if e.alive),
             "edges_known": len(self.edges), "cloud_alive": self.cloud.alive,
+            # the cloud's disk (cloud.min_free_bytes): storage_full 1 while ingest answers busy for space
+            "storage_full": bool(c["storage_full"]) if "storage_full" in c else None,
+            "storage_free_bytes": free if free is not None and free >= 0 else None,    # -1: not measured yet
+            "storage_min_free_bytes": c.get("storage_min_free_bytes"),
         }
 
     def _last_cloud(self, name: str) -> float | None:

@@ -116,9 +116,33 @@ function updateTiles(state) {
   text("t-eval", m.eval_return_std ? `${num(m.eval_return)} ± ${fmtNum(m.eval_return_std)}` : num(m.eval_return));
   text("t-live", `${m.edges_alive}/${m.edges_known}`);
   text("t-cloud", m.cloud_alive ? "up" : "down");
+  updateStorage(m);
   const conn = byId("conn");
   conn.textContent = state.connected ? (state.note || `live · ${state.messages} messages`) : (state.note || "not connected");
   conn.className = "conn" + (state.connected ? " ok" : "");
+}
+
+// The cloud's disk: a red "storage full" badge while ingest answers `busy: storage full`, and the
+// free bytes against cloud.min_free_bytes (the element is made here, next to the connection line).
+function updateStorage(m) {
+  let el = byId("storage");
+  if (!el) {
+    el = document.createElement("div");
+    el.id = "storage";
+    el.style.cssText = "margin-left:1em;padding:2px 8px;border-radius:4px;font-size:90%;";
+    byId("conn").insertAdjacentElement("afterend", el);
+  }
+  const known = m.storage_free_bytes !== null && m.storage_free_bytes !== undefined;
+  const free = known ? `${fmtBytes(m.storage_free_bytes)} free` +
+    (m.storage_min_free_bytes ? ` (min ${fmtBytes(m.storage_min_free_bytes)})` : "") : "";
+  el.dataset.full = m.storage_full ? "1" : "0";
+  el.hidden = !known && !m.storage_full;
+  el.textContent = m.storage_full ? `storage full · ingest paused${free ? " · " + free : ""}` : `disk ${free}`;
+  el.title = m.storage_full ? "the cloud answers uploads `busy: storage full`; the edges keep their chunks and retry"
+                            : "free bytes on the cloud's logdir filesystem (cloud.min_free_bytes)";
+  el.style.background = m.storage_full ? "#d62728" : "transparent";
+  el.style.color = m.storage_full ? "#fff" : "inherit";
+  el.style.fontWeight = m.storage_full ? "bold" : "normal";
 }
 
 function updateTable(state, colours) {

@@ -1,0 +1,178 @@
+"""How hard each world-model loss term pulls on the encoder and the RSSM at initialisation.
+
+    selfdreamer-bench loss-scale [--preset small|paper] [--task cheetah_run] [--data env|synthetic]
+                                 [--seed 0] [--threads N] [--set KEY=VALUE ...] [--json FILE]
+
+For a freshly initialised selfdreamer learner, one batch (a few random-policy episodes of the
+task, frame-masked at env.mask_period and padded as the replay pads them; or synthetic noise), the
+gradient norm that each loss term alone puts on the encoder's and on the RSSM's parameters:
+DreamerPro's reconstruction-free terms (swav, temp, kl, reward; the reference builds no discount
+head for DMC, so there is none here; the KL also without its free nats, since at initialisation
+its mean is often below them and its gradient then 0), their scaled sum, and ACT's -J_A and -J_T under both
+agent.act.reduction values (mean: each sum of Eqs. 4 and 6 divided by its number of terms; sum:
+the paper's literal sums). -J_A trains only the action prototypes, so its rows are 0: ACT reaches
+the world model only through J_T's second term. The ratio columns divide by the DreamerPro sum's
+norm. Nothing is stepped. Learner.model_pass is the learner's own forward pass.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import torch
+
+from selfdreamer.cloud.agent import Learner
+from selfdreamer.cloud.losses import act_losses, kl_balance, transition_pairs
+from selfdreamer.common.config import load_config
+
+from .table import print_table, write_json
+
+DREAMERPRO = ("swav", "temp", "kl", "reward")
+
+
+def env_batch(cfg, rng: np.random.Generator, episodes: int) -> tuple[dict, int]:
+    """B windows of T steps from `episodes` uniform-random-policy episodes (the reference's
+    prefill policy): padded frames (Step.obs), actions, rewards, is_first, kept."""
+    from selfdreamer.edge.envs import make_env
+    eps = []
+    with make_env(cfg.env, seed=int(rng.integers(1 << 31))) as env:
+        for _ in range(episodes):
+            steps = [env.reset()]
+            while not steps[-1].is_last:
+                steps.append(env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32)))
+            eps.append(steps)
+        action_dim = env.action_dim
+    B, T = cfg.train.batch, cfg.train.length
+    windows = []
+    for _ in range(B):
+        steps = eps[int(rng.integers(len(eps)))]
+        if len(steps) < T:
+            raise ValueError(f"train.length {T} exceeds an episode's {len(steps)} steps")
+        start = int(rng.integers(0, len(steps) - T + 1))
+        windows.append(steps[start:start + T])
+    pick = lambda f, dtype: np.asarray([[f(s) for s in w] for w in windows], dtype)
+    return {"image": pick(lambda s: s.obs, np.uint8), "action": pick(lambda s: s.action, np.float32),
+            "reward": pick(lambda s: s.reward, np.float32), "discount": pick(lambda s: s.discount, np.float32),
+            "is_first": pick(lambda s: s.is_first, bool), "kept": pick(lambda s: s.kept, bool)}, action_dim
+
+
+def synthetic_batch(cfg, rng: np.random.Generator, action_dim: int = 6) -> dict:
+    B, T, S = cfg.train.batch, cfg.train.length, cfg.env.image_size
+    first = np.zeros((B, T), bool)
+    first[:, 0] = True
+    action = rng.uniform(-1, 1, (B, T, action_dim)).astype(np.float32)
+    action[first] = 0.0
+    return {"image": rng.integers(0, 256, (B, T, S, S, 3), dtype=np.uint8), "action": action,
+            "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
+            "discount": np.ones((B, T), np.float32), "is_first": first}
+
+
+def _norm(grads) -> float:
+    return float(torch.sqrt(sum((g.float() ** 2).sum() for g in grads if g is not None)
+                            if any(g is not None for g in grads) else torch.zeros(())))
+
+
+def run(args) -> dict:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = load_config(args.preset, overrides=["agent.algo=selfdreamer", f"env.task={args.task}", *args.set])
+    rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    if args.data == "env":
+        batch, action_dim = env_batch(cfg, rng, args.episodes)
+    else:
+        action_dim = 6
+        batch = synthetic_batch(cfg, rng, action_dim)
+    data_s = time.perf_counter() - t0
+    learner = Learner.of(cfg, action_dim, "cpu", seed=args.seed)
+    groups = {"encoder": list(learner.policy.encoder.parameters()), "rssm": list(learner.policy.rssm.parameters())}
+    t0 = time.perf_counter()
+    wm = learner.model_pass(batch)
+    pairs = transition_pairs(wm.action, wm.post.deter, wm.is_first)
+    n_pairs = int(pairs[2].sum())
+    terms = {k: (wm.losses[k], "", learner.scales[k]) for k in DREAMERPRO}
+    kl = learner.agent_cfg.kl                   # below the free nats the KL term has no gradient at all
+    terms["  kl without free nats"] = (kl_balance(wm.post, wm.prior, kl.balance, 0.0, kl.free_avg)[0], "", None)
+    terms["dreamerpro sum"] = (sum(learner.scales[k] * wm.losses[k] for k in DREAMERPRO), "", 1.0)
+    for reduction in ("mean", "sum"):
+        out = act_losses(learner.act.action, learner.act.transition, *pairs, reduction=reduction)
+        terms[f"act -J_A ({reduction})"] = (out["act_action"], reduction, learner.scales["act_action"])
+        terms[f"act -J_T ({reduction})"] = (out["act_transition"], reduction, learner.scales["act_transition"])
+        terms[f"  of which t_model ({reduction})"] = (out["act_t_model"], reduction, None)
+    forward_s = time.perf_counter() - t0
+    params = [p for ps in groups.values() for p in ps]
+    rows = []
+    t0 = time.perf_counter()
+    for name, (loss, reduction, scale) in terms.items():
+        if name.startswith("  of which"):       # the same gradient as its -J_T row; value only
+            rows.append({"term": name.strip(), "reduction": reduction, "value": float(loss.detach()), "scale": None,
+                         "grad_encoder": None, "grad_rssm": None})
+            continue
+        grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True) \
+            if loss.requires_grad else [None] * len(params)
+        n_enc = len(groups["encoder"])
+        rows.append({"term": name.strip(), "reduction": reduction, "value": float(loss.detach()), "scale": scale,
+                     "grad_encoder": _norm(grads[:n_enc]), "grad_rssm": _norm(grads[n_enc:])})
+        if args.verbose:
+            print(f"{name}: done at {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    ref = next(r for r in rows if r["term"] == "dreamerpro sum")
+    for r in rows:
+        for g in ("encoder", "rssm"):
+            v, base = r[f"grad_{g}"], ref[f"grad_{g}"]
+            r[f"ratio_{g}"] = None if v is None or not base else v / base
+    B, T = cfg.train.batch, cfg.train.length
+    return {"preset": cfg.preset, "task": cfg.env.task, "data": args.data, "period": cfg.env.mask_period,
+            "batch": B, "length": T, "views": 2, "act_pairs": n_pairs, "act_k": cfg.agent.act.num_prototypes,
+            "swav_prototypes": cfg.agent.proto.num_prototypes, "seed": args.seed, "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "data_s": data_s, "forward_s": forward_s,
+            "backward_s": time.perf_counter() - t0, "rows": rows}
+
+
+def _fmt(v, spec=".3g") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def show(result: dict) -> None:
+    r = result
+    print(f"Loss scale at initialisation: selfdreamer, preset {r['preset']}, {r['task']} ({r['data']} data, "
+          f"P={r['period']}), batch {r['batch']} x {r['length']} x 2 views, ACT pairs N={r['act_pairs']}, "
+          f"k={r['act_k']}, K={r['swav_prototypes']}; torch {r['torch']}, {r['threads']} CPU threads; "
+          f"data {r['data_s']:.0f} s, forward {r['forward_s']:.0f} s, backward {r['backward_s']:.0f} s")
+    print_table(["term", "value", "scale", "|grad| encoder", "|grad| rssm", "enc / dreamerpro sum",
+                 "rssm / dreamerpro sum"],
+                ([x["term"], _fmt(x["value"], ".4g"), _fmt(x["scale"], "g"), _fmt(x["grad_encoder"]),
+                  _fmt(x["grad_rssm"]), _fmt(x["ratio_encoder"]), _fmt(x["ratio_rssm"])] for x in r["rows"]))
+    mean = next(x for x in r["rows"] if x["term"] == "act -J_T (mean)")
+    total = next(x for x in r["rows"] if x["term"] == "act -J_T (sum)")
+    if mean["grad_rssm"]:
+        print(f"-J_T sum / mean on the RSSM: {total['grad_rssm'] / mean['grad_rssm']:.0f}x "
+              f"(N = {r['act_pairs']} pairs); discount: no head (reference DMC: pred_discount False)")
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(prog="selfdreamer-bench loss-scale", description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="small")
+    p.add_argument("--task", default="cheetah_run", help="env.task of the batch (default: cheetah_run)")
+    p.add_argument("--data", choices=("env", "synthetic"), default="env",
+                   help="env: random-policy episodes of the task, masked and padded; synthetic: noise")
+    p.add_argument("--episodes", type=int, default=2, help="episodes the batch's windows come from")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--json", default=None, help="write the result here")
+    p.add_argument("--verbose", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    result = run(args)
+    show(result)
+    write_json(args.json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""The reproduction's outputs: table.md (laid out like the paper's table) and curves.png."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from . import paper_tables as paper
+from .plan import Scale
+from .results import cell
+
+COLORS = {"dreamer": "tab:blue", "tpc": "tab:orange", "dreamerpro": "tab:green", "selfdreamer": "tab:red"}
+MODES = {"single": "single process (`selfdreamer-train`)",
+         "distributed": "distributed (`selfdreamer-cloud` + `selfdreamer-edge` over Zenoh on loopback)"}
+
+
+def _num(x: float) -> str:
+    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.1f}" if abs(x) >= 10 else f"{x:.2f}"
+
+
+def ours(c: dict) -> str:
+    if c["n"] == 0:
+        return "—"
+    lo, hi = c["env_steps_min"], c["env_steps_max"]
+    text = f"{_num(c['mean'])} ± {_num(c['std'])} @ {lo:,}" + ("" if lo == hi else f"-{hi:,}")
+    if c["n"] < c["runs"]:
+        text += f" ({c['n']}/{c['runs']} seeds)"
+    if c["done"] < c["runs"]:
+        text += " (not finished)"
+    return text
+
+
+def period_text(table: int, period: int) -> str:
+    t = paper.TABLES[table]
+    text = "P=1 (every frame kept)" if period == 1 else f"P={period} (one frame in {period} kept)"
+    if period != t["period"]:
+        text += f"; the paper's table: P={t['period']}"
+    if not t["period_stated"]:
+        text += " (the paper does not state P for this table; read as P=1, see paper_tables.py)"
+    return text
+
+
+def background_text(background: str) -> str:
+    if background == "procedural":
+        return ("natural, the procedural moving background of edge/background.py (no --background-dir; "
+                "the paper used natural videos)")
+    return "none (the DMC default)" if background == "none" else f"natural, the videos of `{background}`"
+
+
+def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str], scale: Scale, *,
+             env_steps: int, period: int, background: str, mode: str, seeds: int, out: str) -> str:
+    t = paper.TABLES[table]
+    lines = [f"# Table {table} reproduced: {t['caption']}", "",
+             f"**Scale: {scale.name}**: {scale.about}. Budget {env_steps:,} env steps per run; "
+             f"the paper's: {paper.PAPER_ENV_STEPS:,}.", "",
+             f"- The paper's numbers: {paper.SOURCE}, Table {table} (final return, mean ± std over runs).",
+             f"- Setting: {period_text(table, period)}; background: {background_text(background)}; "
+             f"mode: {MODES[mode]}; "
+             f"preset `{scale.preset}`; seeds 0-{seeds - 1} ({seeds} per cell).",
+             f"- Ours: mean ± std over seeds (numpy, ddof 0) of each run's final eval return (the policy's "
+             f"mode, {scale.eval_eps} episode(s) per eval unless --set train.eval_eps), at the env steps "
+             f"reached (`@ N`).", ""]
+    head = ["Task"] + [f"{paper.ALGO_NAMES[a]} ({w})" for a in algos for w in ("ours", "paper")]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---|" * len(head))
+    for task in tasks:
+        row = [paper.TASK_NAMES.get(task, task)]
+        for algo in algos:
+            m, s = paper.paper_cell(table, task, algo)
+            bold = (task, algo) in paper.BOLD[table]
+            row += [ours(cell(records, task, algo)), f"**{m} ± {s}**" if bold else f"{m} ± {s}"]
+        lines.append("| " + " | ".join(row) + " |")
+    counts = {k: sum(r["status"] == k for r in records) for k in ("done", "partial", "failed", "not started")}
+    lines += ["", f"Runs: {', '.join(f'{v} {k}' for k, v in counts.items())} (of {len(records)}); "
+              f"run folders under `{os.path.join(out, 'runs')}`; curves in `curves.png`, records in "
+              f"`results.json`. (Bold: as printed in the paper.)", ""]
+    return "\n".join(lines)
+
+
+def mean_band(curves: list[list[list[float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeds' curves on the union of their env steps (each interpolated within its own range):
+    (steps, mean, std) over the seeds that reach each step."""
+    steps = np.array(sorted({p[0] for c in curves for p in c}), dtype=float)
+    rows = []
+    for c in curves:
+        xs, ys = np.array([p[0] for p in c], float), np.array([p[1] for p in c], float)
+        row = np.interp(steps, xs, ys)
+        row[(steps < xs[0]) | (steps > xs[-1])] = np.nan
+        rows.append(row)
+    rows = np.array(rows)
+    return steps, np.nanmean(rows, axis=0), np.nanstd(rows, axis=0)
+
+
+def curves_png(path: str, table: int, records: list[dict], tasks: list[str], algos: list[str],
+               title: str, paper_lines: bool) -> None:
+    """Eval return vs env steps, one panel per task, one colour per algorithm: the mean over seeds
+    and a band of ± one std; with paper_lines, the paper's final return as a dashed line."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cols = min(3, len(tasks))
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        for algo in algos:
+            curves = [r["curve"] for r in records if r["task"] == task and r["algo"] == algo and r["curve"]]
+            color, name = COLORS.get(algo), paper.ALGO_NAMES[algo]
+            if curves:
+                steps, mean, std = mean_band(curves)
+                ax.plot(steps, mean, color=color, label=f"{name} (n={len(curves)})")
+                ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+            if paper_lines:
+                ax.axhline(paper.paper_cell(table, task, algo)[0], color=color, linestyle="--", linewidth=1)
+        ax.set_title(paper.TASK_NAMES.get(task, task))
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("eval return")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="best")
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.set_visible(False)
+    fig.suptitle(title, fontsize=9, wrap=True)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
