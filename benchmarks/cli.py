@@ -12,9 +12,12 @@ COMMANDS: dict[str, str] = {
     "bandwidth": "selfdreamer.benchmarks.bandwidth",       # uplink bytes: masking + codec vs PNG
     "render-fast": "selfdreamer.benchmarks.render_fast",   # fast renderer: speed and pixel difference
     "learner": "selfdreamer.benchmarks.learner_step",      # learner update time per algorithm, breakdown
+    "learners": "selfdreamer.benchmarks.learners",         # N data-parallel learner ranks: updates/s, replay/s
+    "gpu-check": "selfdreamer.benchmarks.gpu_check",       # the GPU path in one bounded run (gpu_check.sh)
     "learning-check": "selfdreamer.benchmarks.learning_check",  # single-process loop: eval return vs random
     "e2e": "selfdreamer.benchmarks.e2e",                   # distributed vs single-process throughput
     "ingest": "selfdreamer.benchmarks.ingest",             # cloud ingest capacity per --workers
+    "load": "selfdreamer.benchmarks.load",                 # 32 simulated edges, one cloud, optionally a router mesh
     "weights": "selfdreamer.benchmarks.weights",           # weights bytes per publish, publish-to-swap latency
     "weights-fidelity": "selfdreamer.benchmarks.weights_fidelity",  # trained policy after float16/int8 vs float32
     "weights-delta": "selfdreamer.benchmarks.weights_delta",   # full vs delta bytes per publish, lag under the budget

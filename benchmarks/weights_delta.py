@@ -2,8 +2,9 @@
 run's consecutive versions, the policy lag they allow under the budget, and the action difference.
 
     selfdreamer-bench weights-delta [--preset paper] [--updates 300] [--batch 4] [--length 16]
-        [--intervals 5 25 100 300] [--tols 0.01 0.02 0.05] [--task cheetah_run] [--period 2]
-        [--episodes 2] [--threads 1] [--uplink benchmarks/results/link_budget.json] [--json FILE]
+        [--intervals 10 50 100 150 300] [--tols 0.02 0.05 0.07 0.1] [--task cheetah_run] [--period 2]
+        [--episodes 2] [--threads 1] [--uplink benchmarks/results/link_budget.json] [--level19-from 0]
+        [--json FILE]
 
 1. Data: `--episodes` random-policy episodes of `--task` rendered through MaskedEnv at mask period
    `--period`, recorded, encoded and decoded as the wire carries them, into the cloud's Replay.
@@ -24,8 +25,9 @@ run's consecutive versions, the policy lag they allow under the budget, and the 
    the mean policy lag is then I / 2, as in link_budget.py.
 4. Action difference: the actor's mean action tanh(mean) (8 steps from a reset on 16 replay
    sequences, the same posterior noise, the mean action fed back) of each edge's rebuilt policy
-   against the learner's float32 policy at the last update; for scale, the float16 rounding alone
-   and the staleness of the learner's own policy I updates earlier.
+   against the learner's float32 policy at the last update (the table: the worst over the intervals
+   that end there); for scale, the float16 rounding alone and the staleness of the learner's own
+   policy I updates earlier.
 """
 from __future__ import annotations
 
@@ -161,6 +163,7 @@ def run(args) -> dict:
     from selfdreamer.common.policy import Policy
     from selfdreamer.common.weights import delta_error, export_policy, fingerprint, import_policy
     from selfdreamer.edge.weights import WeightsReceiver
+    from selfdreamer.protocol import decode, encode
 
     torch.set_num_threads(args.threads)
     cfg = load_config(args.preset, overrides=[f"env.task={args.task}", f"env.mask_period={args.period}",
@@ -179,7 +182,7 @@ def run(args) -> dict:
             pub = WeightsPublisher(wire, "bench", fp, every=1, budget=1e9, delta=mode, quant_tol=tol or 0.0)
             rx = WeightsReceiver(None, "bench", lambda: Policy(cfg.model, action_dim).eval(), fp)
             cases.append({"mode": mode, "tol": tol, "interval": interval, "pub": pub, "rx": rx, "wire": wire,
-                          "sizes": [], "encode_s": [], "apply_s": [], "errors": []})
+                          "sizes": [], "sizes19": [], "encode_s": [], "apply_s": [], "errors": []})
     stale_at = {args.updates - i: None for i in intervals}
     rng = np.random.default_rng(args.seed)
 
@@ -195,6 +198,8 @@ def run(args) -> dict:
         if updates:
             assert pub.last_base == pub.version - 1, (case["mode"], updates, pub.last_base)
             case["sizes"].append(size)
+            if case["mode"] == "quantized" and 0 < args.level19_from <= case["interval"]:   # what zstd -19 saves
+                case["sizes19"].append(len(encode(decode(case["wire"].sent[-1]), level=19)))
         if case["mode"] == "quantized":
             case["errors"].append(delta_error(rx._held[1], export_policy(learner.policy, "float32"), case["tol"]))
 
@@ -233,7 +238,7 @@ def run(args) -> dict:
         if stale_at.get(args.updates - i) is not None:
             reference[f"stale_{i}"] = diff(loaded(stale_at[args.updates - i]))
 
-    from selfdreamer.protocol import PolicyWeights, encode
+    from selfdreamer.protocol import PolicyWeights
     full_end = len(encode(PolicyWeights(run_id="bench", version=1, fingerprint=fp, dtype="float16", updates=0,
                                         env_steps=0, tensors=export_policy(learner.policy, "float16"))))
     full_size = (full_size + full_end) / 2                        # the init's and the last version's
@@ -243,16 +248,21 @@ def run(args) -> dict:
     rows = [{"mode": "full", "tol": None, "bytes": {str(i): full_size for i in intervals}}]
     for mode, tol in modes:
         mine = [c for c in cases if (c["mode"], c["tol"]) == (mode, tol)]
-        last = max(mine, key=lambda c: c["interval"])
+        actions = {str(c["interval"]): diff(c["rx"].current()[0]) for c in mine
+                   if c["rx"]._loaded_version == c["pub"].version and args.updates % c["interval"] == 0}
         rows.append({"mode": mode, "tol": tol,
                      "bytes": {str(c["interval"]): float(np.mean(c["sizes"])) for c in mine},
                      "bytes_all": {str(c["interval"]): c["sizes"] for c in mine},
                      "encode_ms": 1000 * float(np.median([s for c in mine for s in c["encode_s"][1:]])),
                      "apply_ms": 1000 * float(np.median([s for c in mine for s in c["apply_s"][1:]])),
                      "max_error_over_tol": max((max(c["errors"]) for c in mine), default=None) if tol else None,
-                     "actions": diff(last["rx"].current()[0]),
-                     "actions_interval": last["interval"],
+                     "actions_by_interval": actions,      # each edge's policy at the last update
+                     "actions": max(actions.values(), key=lambda d: d["mean"]) if actions else None,
                      "checksum_failures": sum(c["rx"].snapshot()["weights_delta_bad"] for c in mine)})
+        slow = {str(c["interval"]): float(np.mean(c["sizes19"])) for c in mine if c["sizes19"]}
+        if slow:
+            rows.append({"mode": "quantized, zstd 19", "tol": tol, "bytes": slow, "actions": rows[-1]["actions"],
+                         "max_error_over_tol": rows[-1]["max_error_over_tol"]})
     for row in rows:
         points = {int(k): v for k, v in row["bytes"].items()}
         interval, extrapolated = budget_interval(points, per_update, budget, every)
@@ -274,15 +284,18 @@ def main(argv=None) -> int:
     ap.add_argument("--updates", type=int, default=300)
     ap.add_argument("--batch", type=int, default=4, help="sequences per update (paper: 50; CPU: see the doc)")
     ap.add_argument("--length", type=int, default=16, help="steps per sequence (paper: 51)")
-    ap.add_argument("--intervals", type=int, nargs="+", default=[5, 25, 100, 300],
+    ap.add_argument("--intervals", type=int, nargs="+", default=[10, 50, 100, 150, 300],
                     help="updates between consecutive published versions")
-    ap.add_argument("--tols", type=float, nargs="+", default=[0.01, 0.02, 0.05],
+    ap.add_argument("--tols", type=float, nargs="+", default=[0.02, 0.05, 0.07, 0.1],
                     help="cloud.weights_quant_tol values of the quantized mode")
     ap.add_argument("--task", default="cheetah_run")
     ap.add_argument("--period", type=int, default=2, help="mask period P")
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--level19-from", type=int, default=0,
+                    help="also measure quantized deltas re-encoded at zstd level 19 for intervals >= this "
+                         "(0: not; it saved 2-4%% at intervals 100-300 for 10x the encode time)")
     ap.add_argument("--uplink", default=RESULTS, help="link_budget.json with the uplink bytes per env step")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -297,12 +310,14 @@ def main(argv=None) -> int:
     head = ("mode", "tol", *[f"B/publish @{i}" for i in ivs], *[f"vs full @{i}" for i in ivs[-1:]],
             "budget interval", "mean lag", "max err/tol", "|da| mean", "|da| max", "encode ms", "apply ms")
     fmt = lambda x, f="{:.3f}": "-" if x is None else f.format(x)     # noqa: E731
-    print_table(head, ([r["mode"], fmt(r["tol"], "{:g}"), *[f"{r['bytes'][str(i)]:,.0f}" for i in ivs],
-                        *[f"{r['ratio_vs_full'][str(i)]:.3f}" for i in ivs[-1:]],
+    cell = lambda r, i: f"{r['bytes'][str(i)]:,.0f}" if str(i) in r["bytes"] else "-"          # noqa: E731
+    print_table(head, ([r["mode"], fmt(r["tol"], "{:g}"), *[cell(r, i) for i in ivs],
+                        *[f"{r['ratio_vs_full'].get(str(i), math.nan):.3f}" for i in ivs[-1:]],
                         f"{r['budget_interval']:.0f}{'*' if r['extrapolated'] else ''}",
                         f"{r['mean_lag_updates']:.0f}{'*' if r['extrapolated'] else ''}",
                         fmt(r.get("max_error_over_tol")),
-                        fmt(r.get("actions", {}).get("mean"), "{:.4f}"), fmt(r.get("actions", {}).get("max"), "{:.4f}"),
+                        fmt((r.get("actions") or {}).get("mean"), "{:.4f}"),
+                        fmt((r.get("actions") or {}).get("max"), "{:.4f}"),
                         fmt(r.get("encode_ms"), "{:.0f}"), fmt(r.get("apply_ms"), "{:.0f}")] for r in res["rows"]))
     ref = res["reference_actions"]
     print("|da|: mean action difference to the learner's float32 policy (tanh(mean), 16 x 8 steps); for scale: "

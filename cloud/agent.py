@@ -18,6 +18,11 @@ One update, top to bottom (_model_losses, then _update):
   -> [hard copy of the slow critic every slow_target_update updates]
 Every random draw uses the learner's own RNG state (saved in state_dict), so a seeded learner is
 deterministic on CPU whatever else the process does with torch's global RNG.
+
+Several learner ranks (`group`, a cloud/ranks.py Group): each rank runs this same update on its
+own batch; the three optimisers average their gradients over the ranks before clipping (optim.py),
+and update() returns every metric averaged over the ranks, so all ranks step alike and agree on
+the metrics (a non-finite loss stops every rank at the same update).
 """
 from __future__ import annotations
 
@@ -57,9 +62,11 @@ class ModelPass(NamedTuple):
 
 class Learner:
     def __init__(self, model: ModelConfig, agent: AgentConfig, train: TrainConfig, action_dim: int,
-                 device: str | torch.device | None = None, seed: int | None = None):
-        """The sections it uses, each as load_config validated it (common/config/validate.py)."""
+                 device: str | torch.device | None = None, seed: int | None = None, group=None):
+        """The sections it uses, each as load_config validated it (common/config/validate.py);
+        `group`: the learner ranks whose gradients it averages (None: this process alone)."""
         self.model_cfg, self.agent_cfg, self.train_cfg = model, agent, train
+        self.group = group if group is not None and group.world > 1 else None
         self.algo = agent.algo
         self.action_dim = int(action_dim)
         self.device = torch.device(device if device is not None else train.device)
@@ -81,8 +88,8 @@ class Learner:
 
     @classmethod
     def of(cls, cfg: Config, action_dim: int, device: str | torch.device | None = None,
-           seed: int | None = None) -> "Learner":
-        return cls(cfg.model, cfg.agent, cfg.train, action_dim, device, seed)
+           seed: int | None = None, group=None) -> "Learner":
+        return cls(cfg.model, cfg.agent, cfg.train, action_dim, device, seed, group)
 
     # ------------------------------------------------------------------ construction
     def _cuda_index(self) -> int:
@@ -127,12 +134,14 @@ class Learner:
         if "act" in self.modules:
             groups.append({"params": list(self.act.parameters()), "lr": a.act.lr or o.model_lr})
         self.model_params = [p for g in groups for p in g["params"]]
-        self.model_opt = Optimizer("model", groups, o.model_lr, o.eps, o.clip, o.weight_decay)
+        reduce = self.group.average_ if self.group is not None else None
+        self.model_opt = Optimizer("model", groups, o.model_lr, o.eps, o.clip, o.weight_decay, reduce)
         self.actor_params = list(self.policy.actor.parameters())
-        self.actor_opt = Optimizer("actor", self.actor_params, o.actor_lr, o.eps, o.clip, o.weight_decay)
+        self.actor_opt = Optimizer("actor", self.actor_params, o.actor_lr, o.eps, o.clip, o.weight_decay,
+                                   reduce)
         self.critic_params = list(self.critic.parameters())
         self.critic_opt = Optimizer("critic", self.critic_params, o.critic_lr, o.eps, o.clip,
-                                    o.weight_decay)
+                                    o.weight_decay, reduce)
         self.scales = self._loss_scales()
 
     def _loss_scales(self) -> dict[str, float]:
@@ -212,7 +221,10 @@ class Learner:
         with self._rng_scope():
             metrics = self._update(data)
         names = list(metrics)
-        values = torch.stack([metrics[k].detach().float().reshape(()) for k in names]).cpu().tolist()
+        stacked = torch.stack([metrics[k].detach().float().reshape(()) for k in names])
+        if self.group is not None:
+            self.group.average_([stacked])          # the global batch's losses; equal on every rank
+        values = stacked.cpu().tolist()
         out = dict(zip(names, values))
         bad = [k for k in names if k.endswith(("_loss", "_grad_norm")) and not np.isfinite(out[k])]
         if bad:
@@ -353,7 +365,9 @@ class Learner:
                 "rng": {"cpu": self._cpu_rng.clone(),
                         "cuda": self._cuda_rng}})
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, rng: bool = True) -> None:
+        """`rng=False` keeps this learner's own RNG state (a rank > 0 taking rank 0's weights keeps
+        drawing its own noise)."""
         if state.get("algo") != self.algo or state.get("action_dim") != self.action_dim:
             raise ValueError(f"learner state is for algo={state.get('algo')!r} action_dim="
                              f"{state.get('action_dim')}, this learner is algo={self.algo!r} "
@@ -367,6 +381,8 @@ class Learner:
         self.actor_opt.load_state_dict(_clone(state["optim"]["actor"]))
         self.critic_opt.load_state_dict(_clone(state["optim"]["critic"]))
         self.updates = int(state["updates"])
+        if not rng:
+            return
         self._cpu_rng = state["rng"]["cpu"].clone().cpu()
         cuda = state["rng"].get("cuda")
         self._cuda_rng = cuda.clone().cpu() if (cuda is not None and self.device.type == "cuda") else self._cuda_rng

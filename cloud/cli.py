@@ -3,8 +3,9 @@
     selfdreamer-cloud --workers 4 [--listen tcp/127.0.0.1:7447] [--connect ENDPOINT ...]
                       [--algo selfdreamer|dreamerpro|dreamer|tpc] [--preset paper|small|debug]
                       [--config FILE] [--set key=value ...] [--task TASK] [--logdir DIR] [--new-run]
-                      [--device cpu|cuda] [--run-id ID] [--deadline S] [--secure DIR/cloud]
+                      [--device cpu|cuda] [--run-id ID] [--deadline S] [--secure DIR/cloud] [--learners N]
     selfdreamer-cloud config [--preset P] [--set key=value ...]     the resolved config, as YAML
+    torchrun --nproc-per-node G -m selfdreamer.cloud.cli --device cuda ...   one learner rank per GPU
 
 Topology: without --connect this process IS the router (mode "router", listening on --listen,
 loopback by default): nothing else to install. With --connect it joins existing routers as a
@@ -22,6 +23,13 @@ closed). Exit status 0 on a clean stop, 2 for a usage or config error, 1 otherwi
 the embedded router's access control generated from the identities in DIR/cloud/edges and
 DIR/cloud/readers (default deny; see protocol/acl.py), and every weights message signed with
 DIR/cloud/weights-signing.pem. Every endpoint must then be tls/ or quic/.
+
+--learners N (cloud.learners): N data-parallel learner ranks (ranks.py). This process is rank 0:
+it starts ranks 1..N-1 as this same program on 127.0.0.1 and alone opens the Zenoh session,
+ingests, publishes, checkpoints and writes metrics; the others only sample and train
+(follower.py). Under torchrun (RANK and WORLD_SIZE set) every process runs this program, the
+group is torchrun's and rank 0's resolved config is handed to the rest. A rank that dies stops the
+group: exit 1 with one line naming the rank; a restart resumes from the last checkpoint.
 """
 from __future__ import annotations
 
@@ -30,6 +38,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 
 from selfdreamer.common.config import ConfigError, check_device
 from selfdreamer.common.config import cli
@@ -57,24 +66,39 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--deadline", type=float, help="stop after this many seconds (cloud.deadline_s)")
     ap.add_argument("--secure", metavar="DIR", help="identity folder of `selfdreamer-secure init` (DIR/cloud): "
                     "mTLS, access control, signed weights (transport.secure)")
+    ap.add_argument("--learners", type=int, metavar="N", help="data-parallel learner ranks (cloud.learners, "
+                    "default 1): this process is rank 0 and starts N-1 more on 127.0.0.1; global batch "
+                    "N x train.batch. Under torchrun the ranks are torchrun's")
     cli.add_config_args(ap, algo=True, device=True)
     return ap.parse_args(argv)
 
 
-def flag_values(args) -> dict:
+def flag_values(args, placement=None) -> dict:
+    """Typed values of the flags (None: not given); under torchrun (`placement`, a ranks.Placement)
+    cloud.learners is its WORLD_SIZE."""
+    learners = args.learners
+    if placement is not None:
+        if learners is not None and learners != placement.world:
+            raise ConfigError(f"cloud.learners: --learners {learners} but torchrun started {placement.world} "
+                              f"ranks (WORLD_SIZE) (allowed: {placement.world}, or leave --learners out)")
+        learners = placement.world
     return {"cloud.workers": args.workers, "cloud.listen": args.listen, "env.task": args.task,
             "cloud.logdir": args.logdir, "cloud.deadline_s": args.deadline, "transport.secure": args.secure,
-            "cloud.connect": tuple(args.connect) if args.connect else None}
+            "cloud.connect": tuple(args.connect) if args.connect else None, "cloud.learners": learners}
 
 
-def build_config(args):
-    return cli.config_from_args(args, flag_values(args))
+def build_config(args, placement=None):
+    cfg = cli.config_from_args(args, flag_values(args, placement))
+    if placement is not None and cfg.cloud.learners != placement.world:
+        raise ConfigError(f"cloud.learners: {cfg.cloud.learners} but torchrun started {placement.world} ranks "
+                          f"(WORLD_SIZE) (allowed: {placement.world})")
+    return cfg
 
 
-def run_config(args, cfg):
+def run_config(args, cfg, placement=None):
     """The config this start runs with: `cfg` for a new run, or the resumed run's (refusing what may not change)."""
     from selfdreamer.common.config.resume import Command, open_run
-    values = {k: v for k, v in flag_values(args).items() if v is not None}
+    values = {k: v for k, v in flag_values(args, placement).items() if v is not None}
     for flag, key in (("run_id", "transport.run_id"), ("algo", "agent.algo"), ("device", "train.device")):
         if getattr(args, flag) is not None:
             values[key] = getattr(args, flag)
@@ -146,14 +170,26 @@ def main(argv=None) -> int:
     if argv[:1] == ["config"]:
         return print_config(argv[1:])
     args = parse_args(argv)
+    from . import ranks                              # torch: imported after --help has answered
+    try:
+        placement = ranks.from_env()                 # torchrun's ranks, or a rank our rank 0 spawned
+    except ValueError as exc:
+        return cli.fail("selfdreamer-cloud", exc)
+    if placement is not None and placement.world == 1:
+        placement = None                             # torchrun with one process: a cloud alone
+    if placement is not None and placement.rank > 0:
+        cli.setup_logging(args.log_level, name=f"rank{placement.rank} %(name)s")
+        return follower_main(args, placement)
     cli.setup_logging(args.log_level)
     try:
-        cfg = build_config(args)                     # everything is checked before anything is written
+        cfg = build_config(args, placement)          # everything is checked before anything is written
         check_device(cfg.train.device)
+        ranks.check_devices(cfg.train.device, placement.local_world if placement else cfg.cloud.learners)
         ident = load_cloud_identity(cfg.transport.secure) if cfg.transport.secure else None
         spec = session_spec(cfg, ident)
         signer = make_signer(ident) if ident is not None else None
-        cfg, resumed = run_config(args, cfg)
+        cfg, resumed = run_config(args, cfg, placement)
+        ranks.check_devices(cfg.train.device, placement.local_world if placement else cfg.cloud.learners)
         if resumed:
             log.info("resuming the run in %s with its saved config.yaml", cfg.cloud.logdir)
     except (ConfigError, ValueError, TransportError, OSError) as exc:
@@ -161,28 +197,92 @@ def main(argv=None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    device = ranks.rank_device(cfg.train.device, placement.local_rank if placement else 0, cfg.cloud.learners)
 
     from selfdreamer.protocol.transport import Transport
     from .checkpoint import CheckpointError
-    from .server import CloudServer
-    server = None
+    from .server import CloudServer, RankFailure
+    server = group = None
+    clean = False
     try:
+        if cfg.cloud.learners > 1:
+            group = ranks.start(cfg.cloud.learners, argv, device, cfg.cloud.learner_timeout_s,
+                                on_failure=lambda _: stop.set(), placement=placement)
+            group.share_config(cfg)
         with Transport.open(spec, stop) as net:
             log.info("zenoh %s session: listen %s connect %s", spec.mode, list(spec.listen), list(spec.connect))
-            server = CloudServer(cfg, net, cfg.cloud.logdir, cfg.train.device, cfg.cloud.workers, stop,
-                                 deadline_s=cfg.cloud.deadline_s, signer=signer)
+            server = CloudServer(cfg, net, cfg.cloud.logdir, device, cfg.cloud.workers, stop,
+                                 deadline_s=cfg.cloud.deadline_s, signer=signer, group=group)
             try:
-                return server.run()
+                code = server.run()
+                clean = True
+                return code
             finally:
                 server.close()
+    except RankFailure as exc:
+        return rank_failed(group, str(exc))
     except TransportError as exc:
+        if group is not None and group.failure:
+            return rank_failed(group, group.failure)
         print(f"selfdreamer-cloud: {exc}", file=sys.stderr)
         return 1 if not stop.is_set() else 0
     except CheckpointError as exc:                 # no readable checkpoint: refuse rather than start over
         return cli.fail("selfdreamer-cloud", exc)
     except Exception as exc:
+        failure = wait_failure(group, 2.0) if group is not None and isinstance(exc, RuntimeError) else None
+        if failure:                                # a collective raised because a rank died
+            return rank_failed(group, failure)
         log.exception("cloud failed")
         print(f"selfdreamer-cloud: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if group is not None:
+            group.close(clean=clean)
+
+
+def first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+
+
+def wait_failure(group, timeout: float) -> str | None:
+    """The death of a spawned rank, if the watchdog sees one within `timeout` (it polls every 0.2 s)."""
+    end = time.monotonic() + timeout
+    while group.children is not None and group.failure is None and time.monotonic() < end:
+        time.sleep(0.05)
+    return group.failure
+
+
+def rank_failed(group, message: str) -> int:
+    if group is not None and group.children is not None:
+        group.children.reported = True
+    print(f"selfdreamer-cloud: {message}", file=sys.stderr, flush=True)
+    return 1
+
+
+def follower_main(args, placement) -> int:
+    """A learner rank > 0 (spawned by rank 0, or by torchrun): no session, no files, training only."""
+    from . import ranks
+    for sig in (signal.SIGTERM, signal.SIGINT):      # rank 0 decides when the group stops
+        signal.signal(sig, signal.SIG_IGN)
+    ranks.watch_parent(f"learner rank {placement.rank}")
+    try:
+        cfg = build_config(args, placement)          # its timeout and device; the run's config comes from rank 0
+        device = ranks.rank_device(cfg.train.device, placement.local_rank, placement.world)
+        check_device(device)
+    except (ConfigError, ValueError) as exc:
+        return cli.fail("selfdreamer-cloud", exc)
+    from .follower import follow
+    try:
+        group = ranks.Group(placement.rank, placement.world, device, cfg.cloud.learner_timeout_s,
+                            local_world=placement.local_world)
+        cfg = group.share_config()
+        code = follow(cfg, group, device)
+        group.close(clean=True)
+        return code
+    except Exception as exc:
+        log.debug("learner rank %d failed", placement.rank, exc_info=True)
+        print(f"selfdreamer-cloud: learner rank {placement.rank}: {type(exc).__name__}: {first_line(exc)}",
+              file=sys.stderr, flush=True)
         return 1
 
 

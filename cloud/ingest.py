@@ -18,7 +18,7 @@ A full disk is overload too, never a rejection (the edge would quarantine a good
 cloud.min_free_bytes (store.FreeSpace, checked here and again in the worker right before the
 write) the answer is `busy: storage full`; a write that fails anyway answers `busy: storage full`
 (ENOSPC, EDQUOT) or `busy: I/O error: EIO (...)` (any other OSError), and a bug in the worker
-`busy: internal error: <type>`. Nothing is acknowledged that is not on disk, and ingest resumes
+`busy: internal error: <type>`, or `busy: ingest worker died` when the worker holding it died. Nothing is acknowledged that is not on disk, and ingest resumes
 by itself once there is room. The failures are logged in the cloud with their path, once per
 kind and then at most every 30 s with a count.
 """

@@ -9,10 +9,16 @@ One step, in the reference's order:
      p -= lr_t * m / (sqrt(v) + eps). Keras adds eps to the *uncorrected* sqrt(v), PyTorch's Adam
      to the corrected one; with eps = 1e-5 the two differ early in training, so we follow Keras.
 Parameters whose gradient is None are skipped by Adam (they are still decayed, like the reference).
+
+With several learner ranks (cloud/ranks.py) `reduce` averages the gradients over the ranks in
+place before step 1, so the norm, the clip and Adam see the gradient of the global batch's mean
+loss, the same on every rank: what DistributedDataParallel's averaged gradients give, and every
+rank's parameters stay equal.
 """
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 
@@ -52,9 +58,11 @@ class TFAdam(torch.optim.Optimizer):
 class Optimizer:
     """Adam + clip + decay over a fixed list of parameters (param groups may set their own lr)."""
 
-    def __init__(self, name: str, params, lr: float, eps: float, clip: float, weight_decay: float):
+    def __init__(self, name: str, params, lr: float, eps: float, clip: float, weight_decay: float,
+                 reduce: Callable[[list[torch.Tensor]], None] | None = None):
         assert 0 <= weight_decay < 1, weight_decay
         self.name, self.clip, self.wd = name, clip, weight_decay
+        self.reduce = reduce               # averages gradients over the learner ranks in place (or None)
         groups = params if isinstance(params, list) and params and isinstance(params[0], dict) else [
             {"params": list(params)}]
         self.params = [p for g in groups for p in g["params"]]
@@ -67,6 +75,12 @@ class Optimizer:
         grads = [p.grad for p in self.params if p.grad is not None]
         if not grads:
             raise RuntimeError(f"optimizer {self.name}: no parameter has a gradient")
+        if self.reduce is not None:        # which gradients are None depends on the config only: equal on all ranks
+            for p in self.params:
+                if p.grad is not None and not p.grad.is_contiguous():
+                    p.grad = p.grad.contiguous()       # written in place below
+            grads = [p.grad for p in self.params if p.grad is not None]
+            self.reduce(grads)
         norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)).float())
         if self.clip:
             # tf.clip_by_global_norm: g * clip / max(norm, clip)

@@ -82,6 +82,9 @@ def progress_line(rec: dict, total_steps: float = 0, edge_counters: dict | None 
         parts.append(f"up {human_bytes(g('bytes_stored'))} stored")
     if g("downlink_bytes_per_edge"):
         parts.append(f"down {human_bytes(g('downlink_bytes_per_edge'))}/edge")
+    if g("storage_full"):                        # ingest answers `busy: storage full` (cloud.min_free_bytes)
+        free = g("storage_free_bytes")
+        parts.append("STORAGE FULL, ingest paused" + (f" ({human_bytes(free)} free)" if free is not None else ""))
     if total_steps and env is not None:
         if env >= total_steps:                   # the learner still does the updates it owes
             owed, ups = g("limiter_lag"), g("updates_per_s")

@@ -1,7 +1,7 @@
 """Versioned policy weights for the edges, within a downlink budget, plus a `latest` queryable.
 
     pub = WeightsPublisher(transport, run_id, fingerprint, dtype="float16", every=100, budget=1.0,
-                           delta="quantized", quant_tol=0.02)
+                           delta="quantized", quant_tol=0.07)
     if pub.due(updates, uplink_bytes_per_edge):
         pub.publish(learner.policy, updates, env_steps, live_edges, held_versions=[...])
 
@@ -13,7 +13,8 @@ makes the downlink, not the frames, the larger stream. Every edge receives every
     uplink   = chunk bytes stored / edges that sent them
 
 and a publish is due only when at least `every` updates have passed AND the downlink after it would
-stay <= budget x uplink (the next message estimated by the last one). The first publish is exempt
+stay <= budget x uplink (the next message estimated by the last delta, or FIRST_DELTA_GUESS of the
+full one before any). The first publish is exempt
 (an edge must leave the random policy). The cadence therefore adapts to how much data comes in, and
 the cost -- the policy lag of the data, in learner updates -- is measured by `lag()` and reported in
 metrics.jsonl.
@@ -61,7 +62,11 @@ from selfdreamer.protocol.messages import DELTA_DTYPES
 log = logging.getLogger(__name__)
 
 DELTA_MODES = WEIGHT_DELTAS   # cloud.weights_delta
-REPLY_CACHE = 4               # catch-up deltas kept encoded: edges that missed the same version share one
+REPLY_CACHE = 8               # catch-up deltas kept encoded: edges that missed the same version share one
+# due()'s guess of the first delta, as a fraction of the full message (then: the last delta's size).
+# Measured (benchmarks/results/weights_delta_paper.json, 100-300 updates apart): lossless 0.84-0.89,
+# quantized 0.11-0.31 for weights_quant_tol 0.1-0.02. Too low a guess overspends one delta, once.
+FIRST_DELTA_GUESS = {"off": 1.0, "lossless": 0.9, "quantized": 0.3}
 
 
 class Held(NamedTuple):
@@ -192,7 +197,8 @@ class WeightsPublisher:
             return True
         if updates - self.last_updates < self.every:
             return False
-        if self.downlink_per_edge(edges) + (self._estimate or self.last_size) > self.budget * uplink_per_edge:
+        estimate = self._estimate or self.last_size * FIRST_DELTA_GUESS[self.delta]
+        if self.downlink_per_edge(edges) + estimate > self.budget * uplink_per_edge:
             self.skipped_budget += 1
             return False
         return True
@@ -205,7 +211,8 @@ class WeightsPublisher:
         version, updates, env_steps = self.version + 1, int(updates), int(env_steps)
         state = digest = None
         if self.delta == "off":
-            data, base = self._seal(self._full_message(version, updates, env_steps, export_policy(policy, self.dtype))), 0
+            tensors = export_policy(policy, self.dtype)
+            data, base = self._seal(self._full_message(version, updates, env_steps, tensors)), 0
         else:
             state, chain = self._next_state(policy)
             digest = tensor_digest(state)

@@ -26,6 +26,13 @@ retry) while training, publishing, metrics and checkpoints go on, and ingest res
 once there is room. A checkpoint, a weights-version record or a metrics line that fails anyway
 (OSError) is logged naming its path and counted (checkpoint_failures, weights_publish_failures,
 metrics_write_failures), the previous checkpoints stay intact, and it is tried again later.
+
+Several learner ranks (`group`, ranks.py; `--learners N` or torchrun): this is rank 0, the only
+one that serves, publishes, checkpoints and writes metrics. Its limiter decides every global update
+(each consumes N x train.batch sequences, one batch per rank) and it tells the other ranks
+(follower.py) by a control broadcast before each: UPDATE, WAIT (at most every ranks.HEARTBEAT_S
+while there is nothing to do), SYNC + its learner state (before the first update and after each
+checkpoint), STOP at a clean end. A rank that died ends the loop without a final checkpoint.
 """
 from __future__ import annotations
 
@@ -51,6 +58,7 @@ from .ingest import IngestService, Rules
 from .limiter import RateLimiter
 from .progress import CloudProgress
 from .publisher import WeightsPublisher
+from .ranks import STOP, SYNC, UPDATE, WAIT, HEARTBEAT_S, single_stats
 from .batchworkers import BatchWorkers
 from .replay import ReplayMemory
 from .sampler import LocalBatches
@@ -86,7 +94,8 @@ METRICS_FIELDS = {
     "ingest_busy_storage": "'busy: storage full' / 'busy: I/O error' answers: below cloud.min_free_bytes, "
                            "or a store write failed (the edge keeps the chunk and retries)",
     "ingest_store_errors": "store writes that failed with an OSError (ENOSPC, EDQUOT, EIO, ...; logged with the path)",
-    "ingest_errors": "ingest queries a worker failed on (a bug; logged, answered 'busy: internal error')",
+    "ingest_errors": "ingest queries a worker failed on (a bug; logged, answered 'busy: internal error') "
+                     "or held by an ingest worker that died ('busy: ingest worker died')",
     "storage_full": "1 while ingest refuses chunks for want of disk space (below cloud.min_free_bytes "
                     "or after a failed write), else 0",
     "storage_free_bytes": "free bytes on the filesystem of the logdir and store (the least of them)",
@@ -139,9 +148,22 @@ METRICS_FIELDS = {
     "weights_latest_bytes": "bytes served by the weights/latest queryable",
     "weights_latest_queries": "weights/latest queries answered",
     "weights_skipped_budget": "publishes postponed by the downlink budget",
+    "weights_full_bytes": "with cloud.weights_delta on: broadcast bytes of full snapshots",
+    "weights_delta_bytes": "with cloud.weights_delta on: broadcast bytes of deltas (weights_published_bytes = the two)",
+    "weights_full_publishes": "with cloud.weights_delta on: broadcasts that were full snapshots",
+    "weights_delta_publishes": "with cloud.weights_delta on: broadcasts that were deltas",
+    "weights_latest_full": "with cloud.weights_delta on: weights/latest replies that were full snapshots",
+    "weights_latest_delta": "with cloud.weights_delta on: weights/latest replies that were catch-up deltas",
+    "weights_latest_full_bytes": "with cloud.weights_delta on: bytes of those full replies",
+    "weights_latest_delta_bytes": "with cloud.weights_delta on: bytes of those delta replies",
+    "weights_history_versions": "with cloud.weights_delta on: published versions kept as delta bases",
     "downlink_per_uplink": "downlink_bytes_per_edge / uplink_bytes_per_edge",
     "net_bytes_in": "payload bytes this process's zenoh session received",
     "net_bytes_out": "payload bytes this process's zenoh session sent",
+    "learners": "learner ranks in the group (cloud.learners, or torchrun's WORLD_SIZE); a global update "
+                "consumes learners x train.batch sequences",
+    "allreduce_s": "seconds rank 0 spent in the gradient and metric all-reduces (waiting for the slowest "
+                   "rank included; on CUDA until the kernels are queued)",
     # kind "eval": one record per evaluation the edges ran
     "eval_request": "eval: request id",
     "eval_env_step": "eval: env step at which it was requested",
@@ -156,8 +178,11 @@ METRICS_FIELDS = {
 
 class CloudServer:
     def __init__(self, cfg, transport, logdir: str, device: str, workers: int, stop: threading.Event,
-                 deadline_s: float = 0.0, signer=None):
+                 deadline_s: float = 0.0, signer=None, group=None):
         self.cfg, self.net, self.logdir, self.device, self.stop = cfg, transport, logdir, device, stop
+        self.group = group                    # ranks.Group of rank 0, or None: this process alone
+        self._ranks_synced = False            # the other ranks hold this learner's state
+        self._last_control = 0.0
         self.signer = signer                  # protocol.signing.Signer of --secure: weights are signed
         self.run_id = cfg.transport.run_id
         self.t0 = time.monotonic()
@@ -174,7 +199,8 @@ class CloudServer:
         self.publish_failures = 0
         self._publish_after = 0.0
         self._io_errors = LogLimiter(log, every_s=30.0)
-        self.batches = self._batch_source(cfg, workers)
+        self.batches = batch_source(cfg, self.store, workers, cfg.train.seed,
+                                    copies=1 if group is None else group.local_world, stop=stop)
         rules = Rules.of(cfg, self.run_id)
         self.pool = WorkerPool(workers, self.store_root, rules, queue_size=cfg.cloud.ingest_queue,
                                space=self.space)
@@ -212,19 +238,6 @@ class CloudServer:
         transport.subscribe(keys.eval_result_all(self.run_id), self.eval.on_result, queue_size=64)
         transport.token(keys.alive(self.run_id, "cloud"))
         self._rate = (time.monotonic(), self.policy_steps(), 0 if self.learner is None else self.learner.updates)
-
-    def _batch_source(self, cfg, workers: int):
-        args = (cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, cfg.train.seed)
-        if workers > 0 and cfg.cloud.batch_workers > 0:
-            source = BatchWorkers(cfg.cloud.batch_workers, self.store_root, *args,
-                                  memory=ReplayMemory.of(cfg, copies=cfg.cloud.batch_workers))
-            end = time.monotonic() + 600            # the restored counters must be known before resuming
-            while not source.synced() and time.monotonic() < end and not self.stop.is_set():
-                time.sleep(0.05)
-            log.info("replay rebuilt from %s in %d batch worker(s): %s", self.store_root,
-                     cfg.cloud.batch_workers, source.counters())
-            return source
-        return LocalBatches(self.store, *args, memory=ReplayMemory.of(cfg))
 
     # -- disk space ----------------------------------------------------------------------------
     def _watermark(self) -> int:
@@ -300,12 +313,13 @@ class CloudServer:
 
     # -- learner -------------------------------------------------------------------------------
     def _build_learner(self, action_dim: int) -> None:
-        self.learner = Learner.of(self.cfg, action_dim, device=self.device)
+        self.learner = Learner.of(self.cfg, action_dim, device=self.device, group=self.group)
         fp = fingerprint(self.cfg.model, action_dim)
         self.publisher = WeightsPublisher(self.net, self.run_id, fp, dtype=self.cfg.cloud.weights_dtype,
                                           every=self.cfg.cloud.publish_every, budget=self.cfg.cloud.downlink_budget,
                                           signer=self.signer,
-                                          version_file=os.path.join(self.logdir, "weights-version"))
+                                          version_file=os.path.join(self.logdir, "weights-version"),
+                                          **WeightsPublisher.options(self.cfg.cloud))
         log.info("learner built: algo %s, action_dim %d, device %s, fingerprint %s",
                  self.cfg.agent.algo, action_dim, self.device, fp)
         if self.min_free == AUTO:
@@ -361,20 +375,45 @@ class CloudServer:
         steps = self.policy_steps()
         if self.limiter.budget(steps, self.updates) <= 0:
             self.limiter.waiting(steps, self.updates)
+            self._tell_ranks(WAIT)
             self.stop.wait(0.02)
             return False
         t0 = time.perf_counter()
         batch = self.batches.get(timeout=0.1)
         if batch is None:
             self.sampler_wait_s += time.perf_counter() - t0
+            self._tell_ranks(WAIT)
             return False
         self.limiter.running()
         if self.learner is None:
             self._build_learner(int(batch["action"].shape[-1]))
+        if self.group is not None:
+            if not self._ranks_synced:
+                self._sync_ranks()
+            self._tell_ranks(UPDATE)          # every rank now runs this update on its own batch
         t1 = time.perf_counter()
         self.last_losses = self.learner.update(batch)
         self.update_s += time.perf_counter() - t1
         return True
+
+    def _tell_ranks(self, op: int) -> None:
+        """The control broadcast to the other learner ranks (WAIT at most every HEARTBEAT_S)."""
+        if self.group is None:
+            return
+        now = time.monotonic()
+        if op == WAIT and now - self._last_control < HEARTBEAT_S:
+            return
+        self._last_control = now
+        self.group.control(op, 0 if self.learner is None else self.learner.action_dim, self.updates)
+
+    def _sync_ranks(self) -> None:
+        """Rank 0's learner state to the other ranks: they start (or go on) from exactly it."""
+        t0 = time.perf_counter()
+        self._tell_ranks(SYNC)
+        self.group.broadcast_state(self.learner.state_dict())
+        first, self._ranks_synced = not self._ranks_synced, True
+        log.log(logging.INFO if first else logging.DEBUG, "learner state sent to %d rank(s) at update %d (%.2fs)",
+                self.group.world - 1, self.learner.updates, time.perf_counter() - t0)
 
     def _refresh_store(self) -> None:
         try:
@@ -386,8 +425,12 @@ class CloudServer:
     def _publish(self, live_edges: int) -> None:
         """Publish the learner's policy; a weights-version record that cannot be written (a full
         disk) puts it off for RETRY_S (publishing unrecorded could reuse a version after a restart)."""
+        with self._lock:                 # the versions the live edges hold: the base of a delta broadcast
+            held = [int(c["weights_held_version"]) for e, c in self.edge_stats.items()
+                    if e in self.edges and np.isfinite(c.get("weights_held_version", np.nan))]
         try:
-            self.publisher.publish(self.learner.policy, self.updates, self.env_steps(), live_edges=live_edges)
+            self.publisher.publish(self.learner.policy, self.updates, self.env_steps(), live_edges=live_edges,
+                                   held_versions=held)
         except OSError as exc:
             self.publish_failures += 1
             self._publish_after = time.monotonic() + RETRY_S
@@ -412,6 +455,8 @@ class CloudServer:
         if self.learner.updates - self._last_ckpt_updates >= every or \
                 time.monotonic() - self._last_ckpt_time >= self.cfg.cloud.checkpoint_every_s:
             self.checkpoint()
+            if self.group is not None:        # what a restart would load: no rank drifts further
+                self._sync_ranks()
 
     def _maybe_eval(self) -> None:
         record = self.eval.poll()
@@ -483,6 +528,7 @@ class CloudServer:
         out.update(self.limiter.stats(steps, updates))
         out.update(self.pool.stats())
         out.update(self.batches.stats())
+        out.update(self.group.stats() if self.group is not None else single_stats())
         if self.publisher is not None:
             out.update(self.publisher.stats(seen))
             out["downlink_per_uplink"] = out["downlink_bytes_per_edge"] / max(1.0, out["uplink_bytes_per_edge"])
@@ -535,6 +581,10 @@ class CloudServer:
             if self.finished():
                 log.info("trained on %d env steps (train.steps): done", self.env_steps())
                 break
+        if self.group is not None:
+            if self.group.failure:            # no checkpoint: a restart resumes from the last one
+                raise RankFailure(self.group.failure)
+            self._tell_ranks(STOP)
         self._refresh_store()
         self.publish_stats()
         self.checkpoint()
@@ -548,6 +598,29 @@ class CloudServer:
         if self.publisher is not None:
             self.publisher.close()
         self.metrics.close()
+
+
+class RankFailure(RuntimeError):
+    """A learner rank died: the group stopped (one line naming the rank)."""
+
+
+def batch_source(cfg, store: ChunkStore, workers: int, seed: int, copies: int = 1,
+                 stop: threading.Event | None = None):
+    """The batches of one learner rank: cloud.batch_workers processes (with workers > 0) or
+    threads of this process, sampling with `seed`; `copies` learner ranks on this machine share
+    its memory (train.replay_capacity auto). Waits until the replay holds the store (the restored
+    counters must be known before resuming)."""
+    args = (cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, seed)
+    if workers > 0 and cfg.cloud.batch_workers > 0:
+        source = BatchWorkers(cfg.cloud.batch_workers, store.root, *args,
+                              memory=ReplayMemory.of(cfg, copies=cfg.cloud.batch_workers * copies))
+        end = time.monotonic() + 600
+        while not source.synced() and time.monotonic() < end and not (stop is not None and stop.is_set()):
+            time.sleep(0.05)
+        log.info("replay rebuilt from %s in %d batch worker(s): %s", store.root,
+                 cfg.cloud.batch_workers, source.counters())
+        return source
+    return LocalBatches(store, *args, memory=ReplayMemory.of(cfg, copies=copies))
 
 
 def checkpoint_estimate(learner) -> int:

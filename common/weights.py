@@ -172,7 +172,7 @@ def quantized_delta(base: dict, target: dict, tol: float) -> tuple[dict[str, np.
                 r = np.asarray(b.astype(np.float32) + q.astype(np.float32) * step).astype(dtype)
                 bound = tol * rms + np.spacing(np.abs(r)).astype(np.float32)
                 if np.isfinite(r).all() and (np.abs(r.astype(np.float32) - w) <= bound).all():
-                    # |q| <= 7: two per byte (zstd's Huffman codes spend >= 1 bit a byte: ~12% fewer bytes)
+                    # |q| <= 7: two per byte (zstd spends >= 1 bit a byte: 11% fewer bytes 10 updates apart)
                     entries[name] = pack_nibbles(q) if peak <= 7 else q
                     entries[name + STEP_SUFFIX], result[name] = np.array(step), r
                     continue

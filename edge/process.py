@@ -75,7 +75,7 @@ class EdgeProcess:
             state_file = os.path.join(outdir, "weights-version.json")
         self.weights = WeightsReceiver(net, self.run_id, lambda: Policy(cfg.model, action_dim).eval(), fp,
                                        stale_after_s=max(2.0, 3 * cfg.cloud.stats_every_s),
-                                       verifier=verifier, state_file=state_file)
+                                       verifier=verifier, state_file=state_file, edge_id=self.edge_id)
         meta = EpisodeMeta(self.run_id, self.edge_id, self.env.task, self.env.period, self.env.phase)
         self.actor = Actor(self.env, self.weights, self.outbox, meta, e.chunk_steps, seed=cfg.train.seed,
                            step_hz=e.step_hz, disk_retry_s=(e.retry_min_s, e.retry_max_s))

@@ -495,8 +495,8 @@ def _check_weights(m: PolicyWeights, dims):
 def _check_delta(m: PolicyDelta, dims):
     """base_version < version. Each entry: a bit-pattern difference (uint16 for float16, uint32 for
     float32), or steps (uint8: two 4-bit steps per byte, 1 dimension; int8; int16) with a float32
-    scalar "<name>:step" > 0; a step entry belongs to such a tensor; nothing else. Whether the names and shapes are the base's is checked where
-    the base is known (protocol/delta.py apply_delta)."""
+    scalar "<name>:step" > 0; a step entry belongs to such a tensor; nothing else. Whether the
+    names and shapes are the base's is checked where the base is known (protocol/delta.py)."""
     if m.base_version >= m.version:
         raise ProtocolError("PolicyDelta.base_version", f"{m.base_version} is not below version {m.version}")
     field, lossless = "PolicyDelta.tensors", LOSSLESS_DTYPES[m.dtype]

@@ -196,7 +196,8 @@ def test_free_space_is_cached_has_hysteresis_and_notes_failed_writes(tmp_path, m
     monkeypatch.setattr(os, "statvfs", disk)
     caplog.set_level(logging.WARNING, logger="selfdreamer.cloud.store")
     space = FreeSpace([tmp_path, tmp_path / "store"], min_free=4 * MiB, every_s=0.5, clock=clock)
-    assert not space.full() and space.free_bytes == 10 * MiB and disk.calls == 2
+    disk.calls = 0                  # multiprocessing's shared-memory arena may statvfs once when built
+    assert not space.full() and space.free_bytes == 10 * MiB and disk.calls == 2      # one per path
     disk.free = 1 * MiB
     assert not any(space.full() for _ in range(100))                   # cached: no statvfs storm
     assert disk.calls == 2
@@ -580,7 +581,8 @@ def test_the_uplink_counts_a_busy_reason_as_busy_logs_it_once_and_keeps_the_chun
     box = Outbox(str(tmp_path / "outbox"), 10_000)
     for i in range(4):
         box.put(f"chunk-{i}".encode(), f"e-{i}")
-    up = Uplink(net.transport("edge"), box, "ingest/e1", in_flight=2, timeout=2.0, retry_min=0.01, retry_max=0.05)
+    # one upload at a time: with two, a busy reply handled after the other thread's ack logs a new start
+    up = Uplink(net.transport("edge"), box, "ingest/e1", in_flight=1, timeout=2.0, retry_min=0.01, retry_max=0.05)
     up.start()
     try:
         assert wait_for(lambda: box.depth() == 0)

@@ -8,7 +8,10 @@ import torch
 
 from selfdreamer.common.config import load_config, replace_path
 from selfdreamer.common.policy import Policy, policy_step
-from selfdreamer.common.weights import WeightsMismatch, export_policy, fingerprint, import_policy
+from selfdreamer.common.weights import (WeightsMismatch, delta_error, export_policy, fingerprint, import_policy,
+                                        lossless_delta, quantized_delta)
+from selfdreamer.protocol import PolicyDelta, decode, encode
+from selfdreamer.protocol.delta import apply_delta, tensor_digest
 
 
 @pytest.fixture
@@ -124,3 +127,27 @@ def test_int8_import_refuses_a_missing_or_orphan_scale(cfg):
         import_policy(dst, {k: v for k, v in good.items() if k != name + ":scale"}, fp)
     with pytest.raises(WeightsMismatch, match="scales without their tensor"):
         import_policy(dst, dict(good, **{"nothing:scale": np.ones(3, np.float32)}), fp)
+
+
+def test_deltas_of_exported_policies_rebuild_what_import_loads(cfg):
+    """A lossless delta between two exports rebuilds the second bit for bit; a quantized one stays
+    within its tolerance of the float32 source and acts like it."""
+    torch.manual_seed(0)
+    src = Policy(cfg.model, 2)
+    before = export_policy(src, "float16")
+    with torch.no_grad():
+        for p in src.parameters():
+            p.add_(torch.randn_like(p) * 3e-3)
+    after, target = export_policy(src, "float16"), export_policy(src, "float32")
+    fp = fingerprint(cfg.model, 2)
+    for entries, want in ((lossless_delta(before, after), after), quantized_delta(before, target, 0.02)):
+        msg = PolicyDelta("run", 2, 1, fp, "float16", 10, 0, tensor_digest(want), entries)
+        rebuilt = apply_delta(before, 1, decode(encode(msg), expect=PolicyDelta))
+        assert all(rebuilt[k].tobytes() == want[k].tobytes() for k in want)
+        dst = Policy(cfg.model, 2)
+        import_policy(dst, rebuilt, fp)
+        assert delta_error(rebuilt, target, 0.02) <= 1.0
+    obs = np.random.default_rng(0).integers(0, 255, (3, 64, 64, 3), dtype=np.uint8)
+    a_src, _ = _run(src, obs, 7)
+    a_dst, _ = _run(dst, obs, 7)
+    np.testing.assert_allclose(a_dst, a_src, atol=0.1)

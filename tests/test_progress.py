@@ -81,3 +81,9 @@ def test_the_cloud_server_logs_it_where_it_writes_the_stats_record(caplog):
     CloudServer.publish_stats(fake)
     assert written and put == ["selfdreamer/r/stats/cloud"]
     assert any("up 2.1 MB wire / 88 MB raw (42x)" in r.getMessage() for r in caplog.records)
+
+
+def test_progress_line_says_when_storage_is_full():
+    rec = {"env_step": 1000, "updates": 5, "storage_full": 1.0, "storage_free_bytes": 3_000_000.0}
+    assert "STORAGE FULL, ingest paused (" in progress_line(rec)
+    assert "STORAGE" not in progress_line(dict(rec, storage_full=0.0))

@@ -18,8 +18,7 @@ from selfdreamer.common.weights import (delta_error, export_policy, fingerprint,
                                         quantized_delta)
 from selfdreamer.edge import weights as edge_weights
 from selfdreamer.edge.weights import WeightsReceiver
-from selfdreamer.protocol import (PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode, encode, keys,
-                                  signing)
+from selfdreamer.protocol import PolicyDelta, PolicyWeights, WeightsQuery, decode, encode, keys, signing
 from selfdreamer.protocol.delta import apply_delta, pack_nibbles, tensor_digest
 from selfdreamer.protocol.transport import FakeNetwork
 
@@ -169,11 +168,15 @@ def test_quantized_deltas_stay_within_tolerance_over_many_versions():
          "dense": RNG.normal(0, 0.05, (40, 30)).astype(np.float32),
          "bias": RNG.normal(0, 0.01, 40).astype(np.float32)}
     held = {k: v.astype(np.float16) for k, v in w.items()}
+    naive = held["dense"].astype(np.float32)            # quantizing each version's own change instead
     worst, sizes, drift = [], [], {k: np.zeros_like(v) for k, v in w.items()}
     for version in range(2, 82):
+        before = w["dense"].copy()
         for k in w:                         # a random walk with a drift, much smaller than tol per step
             drift[k] = 0.9 * drift[k] + RNG.normal(0, 2e-4, w[k].shape).astype(np.float32)
             w[k] = w[k] + drift[k]
+        step = 2 * tol * np.sqrt(np.mean(np.square(w["dense"], dtype=np.float64)))
+        naive = naive + np.rint((w["dense"] - before) / step) * step
         entries, result = quantized_delta(held, w, tol)
         msg = delta_of(held, result, version=version, base_version=version - 1, entries=entries)
         data = encode(msg)
@@ -187,8 +190,8 @@ def test_quantized_deltas_stay_within_tolerance_over_many_versions():
                             entries=lossless_delta(held, {k: v.astype(np.float16) for k, v in w.items()})))
     assert np.mean(sizes) < 0.5 * len(exact)
     assert entries["bias"].dtype == np.uint16                          # vectors: always exact
-    # without feedback (quantizing each step from the previous target) the error would accumulate
-    assert delta_error(held, w, tol) <= 1.0
+    # without the feedback, the small changes round away and the copy falls behind for good
+    assert delta_error({"dense": naive}, {"dense": w["dense"]}, tol) > 3
 
 
 def test_quantized_delta_falls_back_to_exact_when_steps_do_not_fit_int16():
@@ -456,3 +459,18 @@ def test_a_full_disk_under_the_version_record_logs_once_and_is_retried(model, tm
         rx._record_floor()                                              # the fetch loop's retry
     assert json.loads(state.read_text()) == {"run_id": RUN, "version": 3}
     assert "recorded in" in caplog.text and rx._record_pending is None
+
+
+def test_the_budget_counts_the_next_delta_not_a_full_message(model):
+    cfg, fp = model
+    pub = WeightsPublisher(FakeNetwork().transport("c"), RUN, fp, every=10, budget=1.0, delta="quantized",
+                           quant_tol=0.05)
+    policy = Policy(cfg.model, 6)
+    full = pub.publish(policy, 0, 0)
+    assert not pub.due(10, uplink_per_edge=full * 1.2)          # the first delta: guessed at 0.3 x full
+    assert pub.due(10, uplink_per_edge=full * 1.31)
+    walk(policy, seed=1)
+    delta = pub.publish(policy, 10, 0)
+    assert pub.last_base == 1 and delta < 0.3 * full
+    assert not pub.due(20, uplink_per_edge=full + 1.5 * delta)  # then: the last delta's size
+    assert pub.due(20, uplink_per_edge=full + 2 * delta)

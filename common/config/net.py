@@ -54,7 +54,7 @@ class CloudConfig:
     # weights as a delta against the version the edges hold (cloud/publisher.py): off (always full),
     # lossless (exact bit-pattern difference) or quantized (within weights_quant_tol x rms, error feedback)
     weights_delta: str = "quantized"
-    weights_quant_tol: float = 0.02            # quantized: |edge - cloud| <= this x rms of each tensor (+ 1 ulp)
+    weights_quant_tol: float = 0.07            # quantized: |edge - cloud| <= this x rms of each tensor (+ 1 ulp)
     weights_history_bytes: int = 64 << 20      # published versions kept as delta bases (paper: ~11 at float16)
     stats_every_s: float = 2.0
     max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
@@ -74,6 +74,11 @@ class CloudConfig:
     # "auto" = the newest checkpoint's size (before the first: the model's estimate) + 64 MiB,
     # "0" = no watermark, N = N bytes (a string, like train.replay_capacity: parse_min_free_bytes)
     min_free_bytes: str = "auto"
+    # data-parallel learner ranks (cloud/ranks.py): gradients averaged over `learners` processes, each
+    # sampling its own train.batch, so a global update consumes learners x train.batch sequences;
+    # under torchrun the group is torchrun's (WORLD_SIZE). Rank 0 alone serves, publishes, checkpoints.
+    learners: int = 1
+    learner_timeout_s: float = 600.0           # a rank that stops answering (alive) stops the group after this
 
 
 AUTO = "auto"

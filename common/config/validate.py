@@ -36,7 +36,7 @@ _GE1 = [
     "train.eval_eps", "train.log_every", "train.checkpoint_every", "transport.lease_ms",
     "edge.outbox_max_bytes", "edge.chunk_steps", "edge.in_flight", "cloud.publish_every",
     "cloud.max_chunk_bytes", "cloud.ingest_queue", "cloud.prefetch", "cloud.edge_table_size",
-    "cloud.keep_checkpoints",
+    "cloud.keep_checkpoints", "cloud.learners",
 ]
 _GE0 = [
     "train.prefill", "train.pretrain", "train.eval_every", "train.seed", "train.threads",
@@ -55,7 +55,7 @@ _GT0 = [
     "model.rssm.min_std", "model.actor.min_std", "model.actor.mean_scale", "agent.proto.temperature",
     "agent.proto.sinkhorn_eps", "agent.optim.eps", "agent.optim.clip", "transport.open_timeout_s", "edge.ack_timeout_s",
     "edge.retry_min_s", "edge.retry_max_s", "edge.stats_every_s", "cloud.downlink_budget",
-    "cloud.stats_every_s", "cloud.eval_timeout_s",
+    "cloud.stats_every_s", "cloud.eval_timeout_s", "cloud.learner_timeout_s",
 ]
 _UNIT = ["agent.kl.balance", "agent.behavior.lam"]           # [0, 1]
 _UNIT_OPEN = ["agent.proto.ema_tau", "agent.behavior.gamma"]  # (0, 1]
@@ -155,6 +155,9 @@ def validate(cfg: Config) -> None:
     _number("cloud.weights_history_bytes", cfg.cloud.weights_history_bytes, 0, math.inf)
     if not DEVICE_RE.fullmatch(cfg.train.device):
         raise ConfigError(f"train.device: {cfg.train.device!r} is not a device (allowed: cpu, cuda, cuda:N)")
+    if cfg.cloud.learners > 1 and ":" in cfg.train.device:
+        raise ConfigError(f"train.device: {cfg.train.device!r} with cloud.learners {cfg.cloud.learners} (allowed: cpu, "
+                          "cuda: learner rank r takes cuda:LOCAL_RANK, one GPU each)")
     try:
         check_masking(cfg.env.mask_period, cfg.env.mask_phase)     # the one masking rule
     except ValueError as exc:

@@ -1,0 +1,69 @@
+"""A learner rank > 0: trains on batches of its own, in step with rank 0, and does nothing else.
+
+    code = follow(cfg, group, device)          # 0 once rank 0 says STOP
+
+It opens no Zenoh session, serves and publishes nothing and writes nothing to the logdir. It
+samples from the durable chunk store that rank 0's ingest writes (its own batch workers, or
+threads with --workers 0; seed train.seed + rank), seeing new chunks as the store grows. It
+follows rank 0's control messages (ranks.py): SYNC takes rank 0's learner state (its own noise
+RNG stays its own, seeded by ranks.rank_seed), UPDATE runs one Learner.update on its next batch,
+whose optimisers average the gradients over the ranks, STOP ends it. SIGINT and SIGTERM are
+ignored: rank 0 decides when the group stops (a Ctrl-C reaches every process of the terminal).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import torch
+
+from .agent import Learner
+from .ranks import STOP, SYNC, UPDATE, Group, rank_seed
+from .server import batch_source
+from .store import ChunkStore
+
+log = logging.getLogger(__name__)
+
+WARN_EVERY_S = 30.0
+
+
+def follow(cfg, group: Group, device: str) -> int:
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+    store = ChunkStore(os.path.join(cfg.cloud.logdir, "store"))
+    batches = batch_source(cfg, store, cfg.cloud.workers, cfg.train.seed + group.rank,
+                           copies=group.local_world)
+    learner: Learner | None = None
+    try:
+        while True:
+            op, action_dim, updates = group.control()
+            if op == STOP:
+                log.info("learner rank %d: stopping after %d updates", group.rank,
+                         0 if learner is None else learner.updates)
+                return 0
+            if op == SYNC:
+                if learner is None:
+                    learner = Learner.of(cfg, action_dim, device=device, group=group,
+                                         seed=rank_seed(cfg.train.seed, group.rank, updates))
+                learner.load_state_dict(group.broadcast_state(None), rng=False)
+            elif op == UPDATE:
+                if learner is None or learner.updates != updates:
+                    raise RuntimeError(f"learner rank {group.rank}: out of step with rank 0 (update {updates} "
+                                       f"asked, this rank is at {None if learner is None else learner.updates})")
+                learner.update(_next_batch(batches, group.rank))
+    finally:
+        batches.close()
+
+
+def _next_batch(batches, rank: int) -> dict:
+    """Rank 0 holds a batch and waits in the all-reduce: ours is usually ready (or moments away)."""
+    t0 = last = time.monotonic()
+    while True:
+        batch = batches.get(timeout=1.0)
+        if batch is not None:
+            return batch
+        if time.monotonic() - last >= WARN_EVERY_S:
+            last = time.monotonic()
+            log.warning("learner rank %d: no batch for %.0fs (replay %s); rank 0 waits in the all-reduce",
+                        rank, last - t0, batches.counters())
