@@ -97,7 +97,7 @@ class Learner:
 
     def _build(self) -> None:
         m, a, dev = self.model_cfg, self.agent_cfg, self.device
-        self.policy = Policy(m, self.action_dim)
+        self.policy = Policy(m, self.action_dim, mask_aware=a.mask_aware)
         feat, embed = self.policy.rssm.feat_dim, self.policy.encoder.out_dim
         self.reward_head = MLP(feat, 1, m.reward.layers, m.reward.units, m.reward.act)
         self.critic = MLP(feat, 1, m.critic.layers, m.critic.units, m.critic.act)

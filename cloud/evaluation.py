@@ -25,12 +25,15 @@ class EvalTracker:
     """One evaluation at a time: announce the request (again every few seconds: the broadcast is
     DROP), gather EvalResults de-duplicated by (edge, request), close when enough returns came."""
 
-    def __init__(self, transport, run_id: str, episodes: int, timeout_s: float, request_id: int = 0):
+    def __init__(self, transport, run_id: str, episodes: int, timeout_s: float, request_id: int = 0,
+                 full: bool = False):
         self.transport, self.run_id, self.episodes, self.timeout_s = transport, run_id, episodes, timeout_s
+        self.full = full                  # train.eval_full: the same episodes again with every frame kept
         self.request_id = request_id
         self.current: EvalRequest | None = None
         self._since = self._announced = 0.0
         self._returns: dict[str, list[float]] = {}
+        self._returns_full: dict[str, list[float]] = {}
         self._versions: list[int] = []
         self._lock = threading.Lock()
         self.bad_messages = 0
@@ -41,8 +44,8 @@ class EvalTracker:
         per_edge = max(1, math.ceil(self.episodes / max(1, live_edges)))
         with self._lock:
             self.current = EvalRequest(run_id=self.run_id, request_id=self.request_id, policy_version=version,
-                                       env_step=int(env_step), episodes=per_edge)
-            self._returns, self._versions = {}, []
+                                       env_step=int(env_step), episodes=per_edge, full=self.full)
+            self._returns, self._returns_full, self._versions = {}, {}, []
         self._since = time.monotonic()
         self._announce()
         log.info("eval %d requested: policy v%d at env step %d, %d episode(s) per edge (%d edges)",
@@ -69,6 +72,7 @@ class EvalTracker:
                     or res.edge_id in self._returns:
                 return
             self._returns[res.edge_id] = [float(r) for r in res.returns]
+            self._returns_full[res.edge_id] = [float(r) for r in res.returns_full]
             self._versions.append(res.policy_version)
 
     def poll(self) -> dict | None:
@@ -76,6 +80,7 @@ class EvalTracker:
         with self._lock:
             cur = self.current
             rets = [r for edge in sorted(self._returns) for r in self._returns[edge]]
+            full = [r for edge in sorted(self._returns_full) for r in self._returns_full[edge]]
             versions = list(self._versions)
         if cur is None:
             return None
@@ -89,11 +94,21 @@ class EvalTracker:
         if not rets:
             log.warning("eval %d timed out without any result", cur.request_id)
             return None
-        rets = rets[: self.episodes]
-        return {"kind": "eval", "eval_request": cur.request_id, "eval_env_step": cur.env_step,
-                "eval_policy_version": min(versions), "eval_return": float(np.mean(rets)),
-                "eval_return_std": float(np.std(rets)), "eval_episodes": len(rets), "eval_returns": rets,
-                "eval_partial": len(rets) < self.episodes}
+        rets, full = rets[: self.episodes], full[: self.episodes]
+        record = {"kind": "eval", "eval_request": cur.request_id, "eval_env_step": cur.env_step,
+                  "eval_policy_version": min(versions), "eval_return": float(np.mean(rets)),
+                  "eval_return_std": float(np.std(rets)), "eval_episodes": len(rets), "eval_returns": rets,
+                  "eval_partial": len(rets) < self.episodes}
+        if cur.full:
+            record.update(full_record(full))
+        return record
 
     def busy(self) -> bool:
         return self.current is not None
+
+
+def full_record(returns: list[float]) -> dict:
+    """The full-observation fields of an eval record (train.eval_full): null when none came."""
+    return {"eval_return_full": float(np.mean(returns)) if returns else None,
+            "eval_return_full_std": float(np.std(returns)) if returns else None,
+            "eval_returns_full": list(returns)}

@@ -173,6 +173,11 @@ METRICS_FIELDS = {
     "eval_episodes": "eval: episodes counted",
     "eval_returns": "eval: the returns",
     "eval_partial": "eval: true if it timed out with fewer episodes than asked",
+    "eval_full_env_step": "env step of the newest evaluation with train.eval_full (its eval_env_step; null before one)",
+    "eval_full_return": "that evaluation's eval_return_full (the dashboard's full-observation curve)",
+    "eval_return_full": "eval, with train.eval_full: mean return of the same episodes with every frame kept (P=1)",
+    "eval_return_full_std": "eval, with train.eval_full: standard deviation of those returns",
+    "eval_returns_full": "eval, with train.eval_full: those returns",
 }
 
 
@@ -224,7 +229,9 @@ class CloudServer:
         self._lags: list[int] = []
         self._lock = threading.Lock()
         self.next_eval = cfg.train.eval_every
-        self.eval = EvalTracker(transport, self.run_id, cfg.train.eval_eps, cfg.cloud.eval_timeout_s)
+        self._last_full_eval: tuple = (None, None)          # (env step, eval_return_full) of the newest
+        self.eval = EvalTracker(transport, self.run_id, cfg.train.eval_eps, cfg.cloud.eval_timeout_s,
+                                full=cfg.train.eval_full)
         self._last_ckpt_updates, self._last_ckpt_time = 0, time.monotonic()
         self._restore()
         self.ingest = IngestService(transport, self.run_id, self.pool, queue_size=cfg.cloud.ingest_queue,
@@ -314,7 +321,7 @@ class CloudServer:
     # -- learner -------------------------------------------------------------------------------
     def _build_learner(self, action_dim: int) -> None:
         self.learner = Learner.of(self.cfg, action_dim, device=self.device, group=self.group)
-        fp = fingerprint(self.cfg.model, action_dim)
+        fp = fingerprint(self.cfg.model, action_dim, self.cfg.agent.mask_aware)
         self.publisher = WeightsPublisher(self.net, self.run_id, fp, dtype=self.cfg.cloud.weights_dtype,
                                           every=self.cfg.cloud.publish_every, budget=self.cfg.cloud.downlink_budget,
                                           signer=self.signer,
@@ -463,6 +470,8 @@ class CloudServer:
         if record is not None:
             self.metrics.write({"env_step": self.env_steps(), "updates": self.updates, **record})
             self.progress.on_eval(record)
+            if record.get("eval_return_full") is not None:
+                self._last_full_eval = (record["eval_env_step"], record["eval_return_full"])
             log.info("eval %d: return %.1f over %d episodes (policy v%d)", record["eval_request"],
                      record["eval_return"], record["eval_episodes"], record["eval_policy_version"])
         if self.eval.busy() or self.publisher is None or self.publisher.version == 0:
@@ -524,7 +533,8 @@ class CloudServer:
                "train_return_policy_version": min(v for _, v in rets) if rets else None,
                "policy_lag_updates": float(np.mean(lags)) if lags else None,
                "policy_lag_updates_max": float(np.max(lags)) if lags else None,
-               "uptime_s": now - self.t0}
+               "uptime_s": now - self.t0,
+               "eval_full_env_step": self._last_full_eval[0], "eval_full_return": self._last_full_eval[1]}
         out.update(self.limiter.stats(steps, updates))
         out.update(self.pool.stats())
         out.update(self.batches.stats())

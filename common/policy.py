@@ -4,9 +4,15 @@
     carry = policy.initial(batch)
     carry, action = policy_step(policy, carry, obs_uint8, is_first, sample=True)
 
+    policy = Policy(cfg.model, action_dim, mask_aware=True)     # agent.mask_aware
+    carry, action = policy_step(policy, carry, obs_uint8, is_first, sample=True, kept=kept)
+
 The carry is (latent state, last action). At step i the observation o_i was produced by the
 previous action, so the posterior step reads exactly that pair, as the training scan does; where
 is_first the carry is zeroed first (a new episode), like the reference's `reset` handling.
+A mask-aware policy (agent.mask_aware) acts as its world model trains: at a masked step (`kept`
+False, the frame padded) the latent state is the prior's (img_step), so the padded frame is not
+read; it carries the prior head to the edge for that, which changes its fingerprint.
 """
 from __future__ import annotations
 
@@ -22,6 +28,10 @@ from .heads import Actor
 from .rssm import RSSM, State, map_state
 
 
+def map2(fn, a: State, b: State) -> State:
+    return State(*(fn(x, y) for x, y in zip(a, b)))
+
+
 class Carry(NamedTuple):
     state: State
     action: torch.Tensor
@@ -31,11 +41,11 @@ class Policy(nn.Module):
     """Encoder + RSSM + actor. The learner builds one of these and trains its modules in place,
     so the parameters an edge receives are exactly the ones the learner optimises."""
 
-    def __init__(self, model_cfg: ModelConfig, action_dim: int):
+    def __init__(self, model_cfg: ModelConfig, action_dim: int, mask_aware: bool = False):
         super().__init__()
         if action_dim < 1:
             raise ValueError(f"action_dim must be >= 1, got {action_dim}")
-        self.model_cfg, self.action_dim = model_cfg, int(action_dim)
+        self.model_cfg, self.action_dim, self.mask_aware = model_cfg, int(action_dim), bool(mask_aware)
         e, r, a = model_cfg.encoder, model_cfg.rssm, model_cfg.actor
         self.encoder = ConvEncoder(e.depth, tuple(e.kernels), e.act, e.image_size)
         self.rssm = RSSM(self.encoder.out_dim, self.action_dim, r.deter, r.hidden, r.stoch,
@@ -48,7 +58,7 @@ class Policy(nn.Module):
         return self.actor.mean.weight.device
 
     def edge_prefixes(self) -> tuple[str, ...]:
-        return ("encoder.", *(f"rssm.{m}." for m in self.rssm.edge_modules()), "actor.")
+        return ("encoder.", *(f"rssm.{m}." for m in self.rssm.edge_modules(prior=self.mask_aware)), "actor.")
 
     def edge_tensors(self) -> dict[str, torch.Tensor]:
         """Exactly the parameters that policy_step reads, by name (the prior head is left out
@@ -67,12 +77,14 @@ def _as_tensor(x, device, name: str) -> torch.Tensor:
 
 
 @torch.no_grad()
-def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool
+def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool, kept=None
                 ) -> tuple[Carry, np.ndarray]:
     """One acting step for a batch of B environments.
 
     obs: uint8 (B, H, W, 3), the padded observation; is_first: bool (B,), true on an episode's
     first step; sample: True draws from the actor (training), False takes its mode (evaluation).
+    kept: bool (B,), whether each step's frame was kept (read only by a mask-aware policy, which
+    then needs it: at a masked step it takes the prior instead of reading the padded frame).
     Returns the new carry and the action as float32 numpy (B, A) in [-1, 1]."""
     obs = _as_tensor(obs, policy.device, "obs")
     size = policy.encoder.image_size
@@ -90,6 +102,16 @@ def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool
     state = map_state(lambda x: x * keep, carry.state)
     embed = policy.encoder(preprocess_image(obs))
     post = policy.rssm.obs_step(state, carry.action * keep, embed, sample=True)
+    if policy.mask_aware:
+        if kept is None:
+            raise ValueError("kept: a mask-aware policy (agent.mask_aware) needs each step's kept flag")
+        kept = _as_tensor(kept, policy.device, "kept").bool().reshape(-1)
+        if kept.shape[0] != B:
+            raise ValueError(f"kept: expected shape ({B},), got {tuple(kept.shape)}")
+        masked = (~kept & ~first)[:, None]                       # a first step reads its frame always
+        if masked.any():
+            prior = policy.rssm.img_step(state, carry.action * keep, sample=True)
+            post = map2(lambda p, q: torch.where(masked, q, p), post, prior)
     dist = policy.actor(policy.rssm.get_feat(post))
     action = dist.rsample() if sample else dist.mode(policy.actor.mode_samples)
     return Carry(post, action), action.float().cpu().numpy()

@@ -85,10 +85,11 @@ class RSSM(nn.Module):
     def feat_dim(self) -> int:
         return self.stoch + self.deter
 
-    def edge_modules(self) -> tuple[str, ...]:
-        """The submodules that posterior inference (the edge's obs_step) reads."""
+    def edge_modules(self, prior: bool = False) -> tuple[str, ...]:
+        """The submodules that posterior inference (the edge's obs_step) reads; `prior`: also the
+        prior head (img_step), which a mask-aware edge uses at masked steps."""
         base = ("img_in", "gru", "obs_out", "obs_dist")
-        return base + (("img_out", "img_dist") if self.posterior == "embed" else ())
+        return base + (("img_out", "img_dist") if prior or self.posterior == "embed" else ())
 
     def initial(self, batch: int, device=None) -> State:
         z = lambda n: torch.zeros(batch, n, device=device)

@@ -39,9 +39,9 @@ def _architecture(model_cfg: ModelConfig, action_dim: int) -> dict:
 
 
 @functools.lru_cache(maxsize=64)
-def fingerprint(model_cfg: ModelConfig, action_dim: int) -> str:
+def fingerprint(model_cfg: ModelConfig, action_dim: int, mask_aware: bool = False) -> str:
     with torch.device("meta"):          # shapes only: no memory, no random init
-        policy = Policy(model_cfg, action_dim)
+        policy = Policy(model_cfg, action_dim, mask_aware)
     params = [[name, list(p.shape)] for name, p in policy.edge_tensors().items()]
     text = json.dumps({"arch": _architecture(model_cfg, action_dim), "params": params},
                       sort_keys=True, default=list)
@@ -49,7 +49,7 @@ def fingerprint(model_cfg: ModelConfig, action_dim: int) -> str:
 
 
 def policy_fingerprint(policy: Policy) -> str:
-    return fingerprint(policy.model_cfg, policy.action_dim)
+    return fingerprint(policy.model_cfg, policy.action_dim, policy.mask_aware)
 
 
 def quantize_int8(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -110,6 +110,18 @@ def _returns(data: dict) -> tuple[dict, list, list, list]:
     return train, eval_pts, sorted(cloud_train), sorted(cloud_eval.values())
 
 
+def full_eval_curve(metrics) -> list:
+    """[(env_step, eval_return_full, std)] of the eval records that have one (train.eval_full)."""
+    out = {}
+    for rec in metrics:
+        if _is_eval(rec) and _num(rec.get("eval_return_full")):
+            step = rec.get("eval_env_step", rec.get("env_step"))
+            std = rec.get("eval_return_full_std")
+            if _num(step):
+                out[step] = (step, rec["eval_return_full"], std if _num(std) else 0.0)
+    return sorted(out.values())
+
+
 def figure(data: dict):
     import matplotlib
     matplotlib.use("Agg")
@@ -176,6 +188,9 @@ def figure(data: dict):
         ax.fill_between(xs, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                         color="black", alpha=0.15, lw=0, label="eval ± std")
         ax.plot(xs, mean, "o-", color="black", label="eval (mean)")
+    full = full_eval_curve(data["metrics"])           # train.eval_full: the same episodes, every frame kept
+    if full:
+        ax.plot(*zip(*[(s, m) for s, m, _ in full]), "s--", color="tab:red", label="eval, every frame kept")
     _style(ax, "Returns against env steps", "env steps", "return")
 
     ax = axes[1, 1]

@@ -41,6 +41,7 @@ import torch
 
 from selfdreamer.cloud.agent import Learner
 from selfdreamer.cloud.checkpoint import load_run, rng_state, save_run, set_rng_state
+from selfdreamer.cloud.evaluation import full_record
 from selfdreamer.cloud.ingest import Rules, check_chunk
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
@@ -141,12 +142,15 @@ def _actor(env, weights, sink, cfg: Config, seed: int) -> Actor:
     return Actor(env, weights, sink, meta, cfg.edge.chunk_steps, seed=seed)
 
 
-def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0) -> list[float]:
+def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0,
+             full: bool = False) -> list[float]:
     """Returns of `episodes` eval episodes (the policy's mode; nothing uploaded) on a fresh eval
     env seeded `seed` (the same seed, the same initial states). `weights.current() -> (policy,
-    version)`; each episode starts with a fresh carry."""
+    version)`; each episode starts with a fresh carry. `full`: every frame kept (P=1)."""
     stop = threading.Event()
     with make_env(cfg.env, seed=seed, eval=True) as env:
+        if full:
+            env.full_observation()
         actor = _actor(env, weights, None, cfg, actor_seed)
         return [actor.run_episode(stop, eval=True).ret for _ in range(episodes)]
 
@@ -278,8 +282,12 @@ class Trainer:
 
     def evaluate(self) -> list[float]:
         start = time.perf_counter()
-        returns = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps,
-                           eval_seed(self.cfg, EDGE_ID, self.env_step))     # fresh episodes per eval
+        seed = eval_seed(self.cfg, EDGE_ID, self.env_step)                  # fresh episodes per eval
+        returns = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps, seed)
+        full = []
+        if self.cfg.train.eval_full:                   # the same episodes, every frame kept
+            full = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps,
+                            seed, full=True)
         self.timing["eval"] += time.perf_counter() - start
         self.last_eval, self.last_eval_step = float(np.mean(returns)), self.env_step
         every = self.cfg.train.eval_every
@@ -287,9 +295,11 @@ class Trainer:
             self.next_eval += every
         self.metrics.write({"env_step": self.env_step, "updates": self.learner.updates,
                             "eval_return": self.last_eval, "eval_return_std": float(np.std(returns)),
-                            "eval_returns": returns, "eval_episodes": len(returns)})
+                            "eval_returns": returns, "eval_episodes": len(returns),
+                            **(full_record(full) if self.cfg.train.eval_full else {})})
         self._say(f"eval at env_step {self.env_step}: return {self.last_eval:.1f} "
-                  f"({', '.join(f'{r:.0f}' for r in returns)})")
+                  f"({', '.join(f'{r:.0f}' for r in returns)})"
+                  + (f"; every frame kept: {np.mean(full):.1f}" if full else ""))
         return returns
 
     def run(self) -> dict:

@@ -96,7 +96,7 @@ class Actor:
             return carry, self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
         t0 = time.perf_counter()
         obs = np.array(step.obs[None])              # the env's frame is read-only; torch wants writable
-        carry, action = policy_step(policy, carry, obs, np.array([first]), sample=sample)
+        carry, action = policy_step(policy, carry, obs, np.array([first]), sample=sample, kept=np.array([step.kept]))
         self.act_s += time.perf_counter() - t0
         return carry, np.clip(action[0], -1.0, 1.0)
 

@@ -67,6 +67,12 @@ class FrameMasking:
             raise ValueError(f"{where}: action outside [-1, 1]: {a}")
         return np.clip(a, -1.0, 1.0)
 
+    def full_observation(self) -> "FrameMasking":
+        """Keep every frame from the next reset on (P=1), for the full-observation evaluation
+        (train.eval_full): the same env, seed and episodes, only unmasked."""
+        self.period, self.phase = 1, 0
+        return self
+
     def _record(self, action: np.ndarray, reward: float, discount: float, is_last: bool) -> Step:
         i = self._index
         kept = is_kept(i, self.period, self.phase)

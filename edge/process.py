@@ -67,13 +67,13 @@ class EdgeProcess:
         # eval episodes: a fresh env per request, seeded by (train.eval_seed, edge, request)
         self._make_eval_env = lambda request_id: envs(eval_seed(cfg, self.edge_id, request_id), True)
         action_dim = self.env.action_dim
-        fp = fingerprint(cfg.model, action_dim)
+        fp = fingerprint(cfg.model, action_dim, cfg.agent.mask_aware)
         verifier = state_file = None
         if identity is not None:                          # --secure: signed weights, versions only go up
             from selfdreamer.protocol.signing import Verifier, load_verify_key
             verifier = Verifier(load_verify_key(identity.verify_key))
             state_file = os.path.join(outdir, "weights-version.json")
-        self.weights = WeightsReceiver(net, self.run_id, lambda: Policy(cfg.model, action_dim).eval(), fp,
+        self.weights = WeightsReceiver(net, self.run_id, lambda: Policy(cfg.model, action_dim, cfg.agent.mask_aware).eval(), fp,
                                        stale_after_s=max(2.0, 3 * cfg.cloud.stats_every_s),
                                        verifier=verifier, state_file=state_file, edge_id=self.edge_id)
         meta = EpisodeMeta(self.run_id, self.edge_id, self.env.task, self.env.period, self.env.phase)
@@ -92,7 +92,7 @@ class EdgeProcess:
         self._mismatch_told = -1e9
         self._told_short = False
         self.stop_reason: str | None = None             # why the loop ended early: "signal" or "deadline"
-        log.info("edge %s: task %s, P=%d, run %s, server %s, outbox %s (%d chunks waiting, limit %d bytes), "
+        log.info("edge %s: task %s, P=%d, run %s, server %s, outbox %s (%d chunks waiting), limit %d bytes, "
                  "fingerprint %s", self.edge_id, self.env.task, self.env.period, self.run_id, e.server, outdir,
                  self.outbox.depth(), self.outbox.max_bytes, fp)
 
@@ -154,32 +154,45 @@ class EdgeProcess:
             log.debug("stats not sent: %s", exc)
 
     # -- the loop ------------------------------------------------------------------------------
-    def _run_eval(self, req: EvalRequest) -> None:
+    def _eval_episodes(self, req: EvalRequest, full: bool, versions: list) -> list[float] | None:
+        """The request's episodes on a fresh eval env (seeded per request); `full`: the same
+        episodes with every frame kept (P=1). None if stopped or out of time first."""
         from .actor import Actor
         from .episode import EpisodeMeta
-        rets, versions = [], []
+        rets = []
         with self._make_eval_env(req.request_id) as env:
+            if full:
+                env.full_observation()
             meta = EpisodeMeta(self.run_id, self.edge_id, env.task, env.period, env.phase)
             actor = Actor(env, self.weights, None, meta, self.cfg.edge.chunk_steps, seed=req.request_id,
                           step_hz=self.cfg.edge.step_hz)
             for _ in range(req.episodes):
                 if self._out_of_time():
-                    return
+                    return None
                 res = actor.run_episode(self.stop, eval=True)
                 if res is None:
-                    return
+                    return None
                 rets.append(res.ret)
                 versions.append(res.policy_version)
                 self.actor.eval_episodes += 1
+        return rets
+
+    def _run_eval(self, req: EvalRequest) -> None:
+        versions: list[int] = []
+        rets = self._eval_episodes(req, False, versions)
+        full = self._eval_episodes(req, True, versions) if rets is not None and req.full else []
+        if rets is None or full is None:
+            return
         version = min(versions) if versions else -1
         for r in rets:
             self.returns.append([int(req.env_step), float(r), int(version), 1])
         result = EvalResult(run_id=self.run_id, edge_id=self.edge_id, request_id=req.request_id,
                             policy_version=version, env_step=req.env_step,
-                            returns=np.asarray(rets, np.float32))
+                            returns=np.asarray(rets, np.float32), returns_full=np.asarray(full, np.float32))
         self.net.put(keys.eval_result(self.run_id, self.edge_id), encode(result), block=True)
-        log.info("eval %d: %d episodes with policy v%d, mean return %.1f", req.request_id, len(rets),
-                 version, sum(rets) / max(1, len(rets)))
+        log.info("eval %d: %d episodes with policy v%d, mean return %.1f%s", req.request_id, len(rets),
+                 version, sum(rets) / max(1, len(rets)),
+                 f" (every frame kept: {sum(full) / len(full):.1f})" if full else "")
 
     def _wait_for_learner(self) -> None:
         """edge.max_cloud_lag: keep the train ratio in wall-clock terms, like the single-process loop,

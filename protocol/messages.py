@@ -163,6 +163,7 @@ class EvalRequest(Message):
     policy_version: int
     env_step: int
     episodes: int
+    full: bool                   # also run the episodes with every frame kept (P=1): train.eval_full
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -173,6 +174,7 @@ class EvalResult(Message):
     policy_version: int
     env_step: int
     returns: np.ndarray          # float32 (n,)
+    returns_full: np.ndarray     # float32 (m,): the same episodes with every frame kept; empty unless asked
 
 
 # ---------------------------------------------------------------- field types
@@ -330,7 +332,8 @@ class ReturnRows:
 
 
 DIM_CAPS = {"T": MAX_CHUNK_STEPS, "A": MAX_ACTION_DIM, "K": MAX_CHUNK_STEPS, "H": MAX_FRAME_SIDE,
-            "W": MAX_FRAME_SIDE, "N": MAX_EVAL_EPISODES}
+            "W": MAX_FRAME_SIDE, "N": MAX_EVAL_EPISODES, "M": MAX_EVAL_EPISODES}
+DIM_MIN = {"M": 0}           # named sizes that may be 0 (all others are >= 1)
 
 
 def _bind_dim(field, axis, size, want, dims):
@@ -341,8 +344,9 @@ def _bind_dim(field, axis, size, want, dims):
         if size != dims[want][0]:
             raise ProtocolError(field, f"shape[{axis}] is {size} but {want}={dims[want][0]} "
                                        f"from {dims[want][1]}")
-    elif not 1 <= size <= DIM_CAPS[want]:
-        raise ProtocolError(field, f"shape[{axis}] ({want}) is {size}, not in 1..{DIM_CAPS[want]}")
+    elif not DIM_MIN.get(want, 1) <= size <= DIM_CAPS[want]:
+        raise ProtocolError(field, f"shape[{axis}] ({want}) is {size}, not in "
+                                   f"{DIM_MIN.get(want, 1)}..{DIM_CAPS[want]}")
     else:
         dims[want] = (size, field)
 
@@ -425,11 +429,12 @@ SPECS = {
                  ("edges", IdList())),
     EvalRequest: (
         _RUN, ("request_id", Int(0, MAX_INT)), ("policy_version", Int(-1, MAX_INT)),
-        ("env_step", Int(0, MAX_INT)), ("episodes", Int(1, MAX_EVAL_EPISODES)),
+        ("env_step", Int(0, MAX_INT)), ("episodes", Int(1, MAX_EVAL_EPISODES)), ("full", Bool()),
     ),
     EvalResult: (
         _RUN, _EDGE, ("request_id", Int(0, MAX_INT)), ("policy_version", Int(-1, MAX_INT)),
         ("env_step", Int(0, MAX_INT)), ("returns", Array(np.float32, ("N",), finite=True)),
+        ("returns_full", Array(np.float32, ("M",), finite=True)),
     ),
 }
 # The message kind byte of the envelope. Never renumber: add new kinds at the end.

@@ -52,7 +52,7 @@ def _edge_eval_starts(tmp_path, name: str, eval_seed_value: int = 1_000_000) -> 
         cfg.env, seed, eval))
     try:
         for request in (1, 2):             # two evaluations, one episode each, random policy
-            proc._run_eval(EvalRequest(cfg.transport.run_id, request, 0, 40 * request, 1))
+            proc._run_eval(EvalRequest(cfg.transport.run_id, request, 0, 40 * request, 1, False))
     finally:
         proc.close()
     return starts

@@ -38,24 +38,11 @@ import torch
 from selfdreamer.cloud import ranks
 from selfdreamer.common.config import ConfigError, load_config
 
-A = 2
+from test_learner import A, _batch  # noqa: E402  (the same synthetic batches)
 
 
 def _cfg(*extra):
     return load_config("debug", overrides=["train.threads=1", *extra])
-
-
-def _batch(cfg, seed):
-    rng = np.random.default_rng(seed)
-    B, T = cfg.train.batch, cfg.train.length
-    first = np.zeros((B, T), bool)
-    first[:, 0] = True
-    first[0, T // 2] = True
-    action = rng.uniform(-1, 1, (B, T, A)).astype(np.float32)
-    action[first] = 0
-    return {"image": rng.integers(0, 255, (B, T, 64, 64, 3), dtype=np.uint8), "action": action,
-            "reward": rng.normal(size=(B, T)).astype(np.float32),
-            "discount": np.ones((B, T), np.float32), "is_first": first}
 
 
 def _concat(*batches):

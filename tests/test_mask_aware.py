@@ -89,3 +89,37 @@ def test_the_learner_takes_kept_only_when_mask_aware(algo):
     bad["kept"] = bad["kept"][:, :-1]
     with pytest.raises(ValueError, match="batch kept"):
         learner.update(bad)
+
+
+def test_a_mask_aware_edge_acts_as_its_world_model_trains():
+    """policy_step: at a masked step the padded frame is not read (the prior's state, exactly the
+    learner's scan with `kept`); at a kept step it is. The prior head travels to the edge."""
+    from selfdreamer.common.policy import Policy, policy_step
+    from selfdreamer.common.weights import fingerprint
+    cfg = load_config("debug")
+    torch.manual_seed(0)
+    policy = Policy(cfg.model, A, mask_aware=True).eval()
+    plain = Policy(cfg.model, A)
+    assert any(n.startswith("rssm.img_out.") for n in policy.edge_tensors())
+    assert not any(n.startswith("rssm.img_out.") for n in plain.edge_tensors())
+    assert fingerprint(cfg.model, A, True) != fingerprint(cfg.model, A)
+    size = cfg.model.encoder.image_size
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (4, 1, size, size, 3), dtype=np.uint8)
+    other = rng.integers(0, 255, (1, size, size, 3), dtype=np.uint8)
+    kept = [True, False, True, False]
+
+    def run(replace_at=None):
+        carry, states = None, []
+        for i in range(4):
+            obs = other if i == replace_at else frames[i]
+            torch.manual_seed(10 + i)
+            carry, _ = policy_step(policy, carry, obs, np.array([i == 0]), sample=False, kept=np.array([kept[i]]))
+            states.append(torch.cat([carry.state.mean, carry.state.stoch, carry.state.deter], -1))
+        return states
+
+    base = run()
+    assert all(torch.equal(a, b) for a, b in zip(base, run(replace_at=1)))        # masked: frame unread
+    assert not torch.equal(base[2], run(replace_at=2)[2])                         # kept: frame read
+    with pytest.raises(ValueError, match="kept"):
+        policy_step(policy, None, frames[0], np.array([True]), sample=False)

@@ -67,8 +67,9 @@ SAMPLES = {
     "cloud-stats": CloudStats("run-1", 1.7e9, {"updates": 5.0}, {"loss/model": float("nan"),
                                                                  "loss/actor": float("inf")},
                               ["edge.1", "edge-2"]),
-    "eval-request": EvalRequest("run-1", 7, 12, 100_000, 10),
-    "eval-result": EvalResult("run-1", "edge.1", 7, 12, 100_000, np.array([1.5, 2.0], np.float32)),
+    "eval-request": EvalRequest("run-1", 7, 12, 100_000, 10, True),
+    "eval-result": EvalResult("run-1", "edge.1", 7, 12, 100_000, np.array([1.5, 2.0], np.float32),
+                              np.array([3.5, 4.0], np.float32)),
 }
 
 
@@ -601,6 +602,8 @@ BAD_OTHERS = [
     (SAMPLES["eval-request"], dict(episodes=0), "EvalRequest.episodes", ["0 not in 1..1000"]),
     (SAMPLES["eval-result"], dict(returns=np.array([np.nan], np.float32)), "EvalResult.returns[0]", ["nan"]),
     (SAMPLES["eval-result"], dict(returns=np.zeros(0, np.float32)), "EvalResult.returns", ["0", "1..1000"]),
+    (SAMPLES["eval-result"], dict(returns_full=np.array([np.inf], np.float32)), "EvalResult.returns_full[0]", ["inf"]),
+    (SAMPLES["eval-result"], dict(returns_full=np.zeros(1001, np.float32)), "EvalResult.returns_full", ["1001", "0..1000"]),
 ]
 
 

@@ -108,9 +108,10 @@ messages = st.one_of(
               st.text(max_size=40)),
     st.builds(EdgeStats, ids, ids, finite, float_maps, rows),
     st.builds(CloudStats, ids, finite, float_maps, float_maps, st.lists(ids, max_size=4)),
-    st.builds(EvalRequest, ids, ints, versions, ints, st.integers(1, 1000)),
+    st.builds(EvalRequest, ids, ints, versions, ints, st.integers(1, 1000), st.booleans()),
     st.builds(EvalResult, ids, ids, ints, versions, ints,
-              hnp.arrays(np.float32, st.integers(1, 5), elements=st.floats(**f32))),
+              hnp.arrays(np.float32, st.integers(1, 5), elements=st.floats(**f32)),
+              hnp.arrays(np.float32, st.integers(0, 5), elements=st.floats(**f32))),
 )
 
 

@@ -34,7 +34,8 @@ class TrainConfig:
     # fits in half the physical RAM (split over the batch workers), "0" = all, N = N steps
     replay_capacity: str = AUTO
     replay_compressed: bool = True     # keep frames as the wire's zstd bytes, decode them when sampling
-    eval_seed: int = 1_000_000         # every eval: a fresh env seeded this, reset eval_eps times (same episodes)
+    eval_seed: int = 1_000_000         # eval envs are seeded from this, the edge id and the eval (fresh episodes each time)
+    eval_full: bool = False            # also play each eval's episodes with every frame kept (P=1): eval_return_full
 
 
 def parse_replay_capacity(value) -> int | str:

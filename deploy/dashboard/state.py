@@ -85,6 +85,7 @@ class CloudTrack:
     series: dict = field(default_factory=dict)
     train_curve: dict = field(default_factory=dict)  # (env_step, return) -> [env_step, return]
     eval_curve: dict = field(default_factory=dict)   # eval env_step -> [env_step, mean, std, episodes]
+    eval_full_curve: dict = field(default_factory=dict)   # train.eval_full: env_step -> [env_step, mean]
 
 
 class RunState:
@@ -166,6 +167,9 @@ class RunState:
                 if rate and rate not in counters and dt and name in prev and value >= prev[name]:
                     self._series(c.series, rate).add(x, (value - prev[name]) / dt)
             step = _first(counters, ENV_STEP)
+            full_step, full = counters.get("eval_full_env_step"), counters.get("eval_full_return")
+            if _num(full_step) and _num(full):            # the newest full-observation evaluation
+                c.eval_full_curve[float(full_step)] = [float(full_step), _round(float(full))]
             if step is not None and counters.get("train_return") is not None:
                 # the mean return of the episodes that arrived since the last report, at the total step
                 c.train_curve[(step, counters["train_return"])] = [step, _round(counters["train_return"])]
@@ -189,6 +193,8 @@ class RunState:
                     if not (_num(step) and _num(mean)):
                         continue
                     std, n = rec.get("eval_return_std"), rec.get("eval_episodes")
+                    if _num(rec.get("eval_return_full")):
+                        self.cloud.eval_full_curve[float(step)] = [float(step), _round(float(rec["eval_return_full"]))]
                     self.cloud.eval_curve[float(step)] = [float(step), _round(float(mean)),
                                                           _round(float(std)) if _num(std) else 0.0,
                                                           float(n) if _num(n) else 0.0]
@@ -285,6 +291,7 @@ class RunState:
         return {
             "run": self.run, "now": round(now, 2), "wall0": self.wall0, "sources": list(self.sources),
             "cloud": {"train_curve": sorted(self.cloud.train_curve.values()), "eval_curve": self._eval_curve(),
+                      "eval_full_curve": sorted(self.cloud.eval_full_curve.values()),
                       "series": {k: s.points for k, s in self.cloud.series.items()}},
             "edges": {eid: {"series": {k: s.points for k, s in e.series.items()},
                             "returns": sorted(e.returns.values())}

@@ -84,6 +84,10 @@ function buildSeries(state) {
   const evalPts = (state.cloud.eval_curve || []).map(r => [r[0], r[1], r[2]]);
   s.returns.push({name: "eval (mean ± std)", color: "#111111", points: evalPts, mode: "both", width: 2.2,
                   radius: 3.5, band: true});
+  // train.eval_full: the same eval episodes with every frame kept (P=1)
+  const fullPts = state.cloud.eval_full_curve || [];
+  if (fullPts.length) s.returns.push({name: "eval, every frame kept", color: "#d62728", points: fullPts,
+                                      mode: "both", width: 1.8, radius: 3, dash: RAW_DASH});
 
   s.version = [{name: "cloud", color: "#111", points: cs.policy_version || [], width: 3},
                ...perEdge(state, col, "policy_version")];
