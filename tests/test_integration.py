@@ -204,11 +204,16 @@ def test_1_every_chunk_exactly_once_padding_and_weights(mixed_edges):
                 assert np.allclose([st.reward for st in seen], ep["reward"]) and np.isclose(ret, ep["reward"].sum())
 
     # weights came back and the edges acted with them
+    firsts = []
     for s in (s1, s2, s3):
         c = s["counters"]
         assert c["policy_version"] >= 1 and c["swaps"] >= 1 and c["weights_refused"] == 0
         versions = [v for _, _, v, _, _ in s["episodes"]]
-        assert versions[0] == -1 and versions[-1] >= 1 and versions == sorted(versions), versions
+        # each edge's policy advanced during the run (an edge that started late may already have
+        # begun with v1: the first edge's first episode is the whole prefill)
+        assert versions[0] < versions[-1] and versions[-1] >= 1 and versions == sorted(versions), versions
+        firsts.append(versions[0])
+    assert min(firsts) == -1, firsts                    # the run began with the random policy
     chunks = [store.load(e) for e in store.entries()]
     assert max(c.policy_version for c in chunks) >= 2
     last = records(logdir)[-1]
