@@ -61,6 +61,8 @@ services:
       - /secure/cloud
       - --workers
       - ${SD_WORKERS:-2}
+      - --learners                # data-parallel learner ranks (README "Several learners")
+      - ${SD_LEARNERS:-1}
       - --logdir
       - /logdir/cloud
     shm_size: 1gb

@@ -8,7 +8,7 @@
 #   SD_EDGES=4 SD_TASK=reacher_easy SD_PRESET=small docker compose -f deploy/compose.yaml up
 # (the launcher: -e SD_TASK=reacher_easy, --scale edge=4). SD_ALGO (selfdreamer | dreamerpro |
 # dreamer | tpc), SD_DEVICE (cpu | cuda), SD_CONFIG (a YAML config file for cloud and edges; a path
-# under /logdir is the same file in both worlds), SD_PRESET, SD_TASK, SD_MASK_PERIOD, SD_WORKERS
+# under /logdir is the same file in both worlds), SD_PRESET, SD_TASK, SD_MASK_PERIOD, SD_WORKERS, SD_LEARNERS
 # (ingest workers: 2 in Docker; the launcher's default follows the machine's cores).
 #
 # Edges: the launcher names replica i edge-i with seed i and outbox <logdir>/outbox/edge-i. Docker
@@ -63,6 +63,8 @@ services:
       - tcp/${SD_BIND_HOST:-0.0.0.0}:${SD_ZENOH_PORT:-7447}
       - --workers
       - ${SD_WORKERS:-2}
+      - --learners                # data-parallel learner ranks (README "Several learners")
+      - ${SD_LEARNERS:-1}
       - --logdir
       - /logdir/cloud
     shm_size: 1gb                 # batch workers hand batches over in /dev/shm (Docker's default is 64 MB;

@@ -9,7 +9,7 @@
 #   bash deploy/run.sh status            # what the running launcher runs (another terminal)
 #
 # Knobs (environment or -e): SD_TASK, SD_PRESET, SD_ALGO, SD_DEVICE, SD_CONFIG, SD_EDGES,
-# SD_MASK_PERIOD, SD_WORKERS, SD_RUN, SD_ZENOH_PORT (7447), SD_DASHBOARD_PORT (8080),
+# SD_MASK_PERIOD, SD_WORKERS, SD_LEARNERS, SD_RUN, SD_ZENOH_PORT (7447), SD_DASHBOARD_PORT (8080),
 # SD_BIND_HOST (127.0.0.1; 0.0.0.0 lets edges on other machines connect).
 set -euo pipefail
 cd "$(dirname "$0")/.."

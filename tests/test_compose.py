@@ -328,20 +328,20 @@ def flag(argv, name):
 
 @pytest.mark.parametrize("secure", [False, True], ids=["compose.yaml", "compose.secure.yaml"])
 def test_launcher_config_shows_the_stack_variables(capsys, monkeypatch, tmp_path, secure):
-    for var in ("SD_ALGO", "SD_DEVICE", "SD_CONFIG", "SD_WORKERS", "SD_PRESET", "SD_TASK", "SD_MASK_PERIOD",
+    for var in ("SD_ALGO", "SD_DEVICE", "SD_CONFIG", "SD_WORKERS", "SD_LEARNERS", "SD_PRESET", "SD_TASK", "SD_MASK_PERIOD",
                 "SD_EDGES", "SD_OUTBOX", "SD_SECURE"):
         monkeypatch.delenv(var, raising=False)
     where = ["--logdir", tmp_path] + (["--secure", tmp_path / "ids"] if secure else [])
     code, out, err = launch_config(capsys, *where, "-e", "SD_ALGO=dreamer", "-e", "SD_DEVICE=cuda",
-                                   "-e", "SD_CONFIG=/logdir/sd.yaml", "-e", "SD_WORKERS=3", "-e", "SD_PRESET=debug",
+                                   "-e", "SD_CONFIG=/logdir/sd.yaml", "-e", "SD_WORKERS=3", "-e", "SD_LEARNERS=2", "-e", "SD_PRESET=debug",
                                    "-e", "SD_TASK=reacher_easy", "-e", "SD_MASK_PERIOD=3")
     assert code == 0, err
     procs = process_lines(out)
     assert set(procs) == {"cloud-1", "edge-1", "edge-2", "dashboard-1"}
     cloud = procs["cloud-1"]
     assert Path(cloud[0]).name == "selfdreamer-cloud"
-    assert (flag(cloud, "--algo"), flag(cloud, "--device"), flag(cloud, "--workers"), flag(cloud, "--preset")) == \
-        ("dreamer", "cuda", "3", "debug")
+    assert (flag(cloud, "--algo"), flag(cloud, "--device"), flag(cloud, "--workers"), flag(cloud, "--preset"),
+            flag(cloud, "--learners")) == ("dreamer", "cuda", "3", "debug", "2")
     assert f"--config={tmp_path}/sd.yaml" in cloud            # /logdir/... is the host logdir locally
     assert "env.task=reacher_easy" in cloud
     for name in ("edge-1", "edge-2"):
