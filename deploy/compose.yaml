@@ -8,8 +8,9 @@
 #   SD_EDGES=4 SD_TASK=reacher_easy SD_PRESET=small docker compose -f deploy/compose.yaml up
 # (the launcher: -e SD_TASK=reacher_easy, --scale edge=4). SD_ALGO (selfdreamer | dreamerpro |
 # dreamer | tpc), SD_DEVICE (cpu | cuda), SD_CONFIG (a YAML config file for cloud and edges; a path
-# under /logdir is the same file in both worlds), SD_PRESET, SD_TASK, SD_MASK_PERIOD, SD_WORKERS, SD_LEARNERS
-# (ingest workers: 2 in Docker; the launcher's default follows the machine's cores).
+# under /logdir is the same file in both worlds), SD_PRESET, SD_TASK, SD_MASK_PERIOD, SD_WORKERS
+# (ingest workers: 2 in Docker; the launcher's default follows the machine's cores), SD_LEARNERS
+# (data-parallel learner ranks, 1).
 #
 # Edges: the launcher names replica i edge-i with seed i and outbox <logdir>/outbox/edge-i. Docker
 # gives replicas no index; the image's entrypoint gives them the same names, seeds and outboxes,
