@@ -76,13 +76,7 @@ class Disk:
         return types.SimpleNamespace(f_bavail=self.free, f_frsize=1)
 
 
-def wait_for(pred, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
+from test_outbox_uplink import wait_for  # noqa: E402
 
 
 def messages(caplog, text):
@@ -585,11 +579,11 @@ def test_the_uplink_counts_a_busy_reason_as_busy_logs_it_once_and_keeps_the_chun
     up = Uplink(net.transport("edge"), box, "ingest/e1", in_flight=1, timeout=2.0, retry_min=0.01, retry_max=0.05)
     up.start()
     try:
-        assert wait_for(lambda: box.depth() == 0)
+        assert wait_for(lambda: box.depth() == 0, 10)
         with lock:
             state["plain"] = 3                                          # plain busy (a full queue): not logged
         box.put(b"chunk-x", "e-x")
-        assert wait_for(lambda: box.depth() == 0)
+        assert wait_for(lambda: box.depth() == 0, 10)
     finally:
         up.stop()
     s = up.stats.snapshot()

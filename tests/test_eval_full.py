@@ -1,7 +1,6 @@
 """train.eval_full: each evaluation also plays its episodes with every frame kept (P=1), paired with
 the masked ones by seed, while the training data stays masked (issue 11, part 3)."""
 import threading
-import time
 
 import numpy as np
 
@@ -13,13 +12,8 @@ from selfdreamer.edge.process import EdgeProcess
 from selfdreamer.protocol import EvalRequest, EvalResult, decode, keys
 from selfdreamer.protocol.fake import FakeNetwork
 
+from test_outbox_uplink import wait_for
 from test_single import tiny
-
-
-def wait_for(pred, timeout=5.0):
-    end = time.monotonic() + timeout
-    while not pred() and time.monotonic() < end:
-        time.sleep(0.02)
 
 
 def test_full_observation_keeps_every_frame_of_the_same_episode():

@@ -228,13 +228,7 @@ def test_replay_bytes_counts_the_compressed_bytes_it_holds(tmp_path):
 
 
 # ------------------------------------------------------------------------------ batch workers
-def wait_for(cond, timeout=60.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
+from test_batchworkers import wait_for  # noqa: E402  (60 s: worker processes start slowly)
 
 
 @pytest.mark.parametrize("compressed", [False, True])

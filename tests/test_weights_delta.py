@@ -5,7 +5,6 @@ import dataclasses
 import errno
 import json
 import logging
-import time
 
 import numpy as np
 import pytest
@@ -204,13 +203,7 @@ def test_quantized_delta_falls_back_to_exact_when_steps_do_not_fit_int16():
 
 
 # ----------------------------------------------------------------------------- publisher and edge
-def wait_for(pred, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
+from test_outbox_uplink import wait_for  # noqa: E402
 
 
 def held_tensors(rx):
