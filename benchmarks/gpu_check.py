@@ -28,6 +28,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -125,6 +126,15 @@ def start(cmd: list[str], log_path: str) -> subprocess.Popen:
     with open(log_path, "w") as log:     # the child keeps its own descriptor
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
+
+
+def _started(log_path: str) -> bool:
+    """Whether an edge got as far as its start line (and so its signal handlers)."""
+    try:
+        with open(log_path, errors="replace") as fh:
+            return re.search(r"edge \S+: task \S+, P=", fh.read()) is not None    # edge/process.py's start line
+    except OSError:
+        return False
 
 
 def stop(proc: subprocess.Popen | None, grace_s: float) -> int | None:
@@ -370,6 +380,7 @@ def run_stack(args, work: str, budget: Budget) -> dict:
                 e.send_signal(signal.SIGTERM)
         t_term = time.monotonic()
         facts["edge_exits"] = [stop(e, max(1.0, STOP_S / 3 - (time.monotonic() - t_term))) for e in edges]
+        facts["edge_started"] = [_started(os.path.join(work, f"edge-{i}.log")) for i in range(1, len(edges) + 1)]
         facts["cloud_exit"] = stop(cloud, STOP_S)
     facts["records"] = stats_records(logdir)
     facts["edge_summaries"] = []
@@ -398,7 +409,10 @@ def analyse_stack(facts: dict, ratio: float, action_repeat: int, pretrain: int) 
     out = {"errors": [facts["error"]] if facts.get("error") else []}
     if facts.get("cloud_exit") not in (0, None) and not out["errors"]:
         out["errors"].append(f"the cloud exited {facts['cloud_exit']} after SIGTERM (0 expected)")
-    bad_edges = [i + 1 for i, rc in enumerate(facts.get("edge_exits", [])) if rc not in (0, 1)]
+    # an edge still importing when the run ended dies of the SIGTERM before its handler exists
+    started = facts.get("edge_started") or [True] * len(facts.get("edge_exits", []))
+    bad_edges = [i + 1 for i, rc in enumerate(facts.get("edge_exits", []))
+                 if rc not in (0, 1) and not (rc == -signal.SIGTERM and not started[i])]
     if bad_edges:
         out["errors"].append(f"edges {bad_edges} exited {[facts['edge_exits'][i - 1] for i in bad_edges]}")
     if not recs:
