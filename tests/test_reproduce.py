@@ -10,7 +10,10 @@ import pytest
 
 from selfdreamer.benchmarks.reproduce import cli, paper_tables as paper
 from selfdreamer.benchmarks.reproduce.plan import SCALES, plan
-from selfdreamer.benchmarks.reproduce.report import mean_band, ours
+from selfdreamer.benchmarks.reproduce.report import mean_band, ours, table_md
+from selfdreamer.benchmarks.reproduce.results import record
+from selfdreamer.benchmarks.reproduce.runner import Options
+from selfdreamer.common.metrics import MetricsLogger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, "..", "shared", "paper", "000_aaa04f613ce5935e.txt")
@@ -98,6 +101,52 @@ def test_runs_of_different_tables_never_share_a_folder():
     assert len(names) == 4 * 6 * 4 * 2
     nat = plan(4, ["cheetah_run"], ["tpc"], 1, SCALES["small"])[0]
     assert nat.name == "cheetah_run.tpc.p1.nat.seed0" and "env.natural_background=true" in nat.overrides
+
+
+def test_options_name_the_run_folders_and_resumable_sets_do_not():
+    base = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"])[0]
+    assert base.options == () and base.name == "finger_spin.selfdreamer.p3.seed0"
+    run = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"], threads=1,
+               overrides=["train.eval_full=true", " agent.mask_aware = true", "train.threads=2", "train.eval_eps=3",
+                          "agent.mask_aware=false"])[0]
+    # sorted by key, a later --set of the same key wins; threads and eval_eps (a resume may change them) are no option
+    assert run.options == ("agent.mask_aware=false", "train.eval_full=true")
+    assert run.name == "finger_spin.selfdreamer.p3.seed0.agent.mask_aware=false+train.eval_full=true"
+    assert "train.threads=2" in run.overrides and "train.eval_eps=3" in run.overrides
+    only_resumable = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"], overrides=["train.threads=2"])[0]
+    assert only_resumable.name == base.name
+    odd = plan(4, ["cheetah_run"], ["tpc"], 1, SCALES["small"], overrides=["env.background_max_videos=3",
+                                                                           "model.rssm.deter=200"])[0]
+    assert odd.name == "cheetah_run.tpc.p1.nat.seed0.env.background_max_videos=3+model.rssm.deter=200"
+    long = plan(2, ["finger_spin"], ["dreamer"], 1, SCALES["small"], overrides=["agent.act.lr=0.0003",
+                "model.actor.units=400", "model.critic.units=400", "model.reward.units=400"])[0]
+    spaced = plan(2, ["finger_spin"], ["dreamer"], 1, SCALES["small"], overrides=["model.encoder.act=elu x"])[0]
+    for r in (long, spaced):
+        assert re.fullmatch(r"finger_spin\.dreamer\.p2\.seed0\.set-[0-9a-f]{10}", r.name), r.name
+    assert long.name != spaced.name
+
+
+def test_full_observation_evaluations_in_records_and_table(tmp_path):
+    run = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"], overrides=["train.eval_full=true"])[0]
+    opts = Options(out=str(tmp_path))
+    path = tmp_path / "runs" / "small" / run.name
+    logger = MetricsLogger(path, tensorboard=False)     # what selfdreamer-train writes, as it writes it
+    logger.write({"env_step": 5000, "eval_return": 10.0, "eval_return_full": 30.0})
+    logger.write({"env_step": 10000, "eval_return": 20.0, "eval_return_full": 60.0})
+    logger.write({"env_step": 12000, "updates": 3})
+    logger.close()
+    rec = record(run, opts)
+    assert rec["options"] == ["train.eval_full=true"] and rec["status"] == "partial" and rec["env_steps"] == 12000
+    assert rec["curve"] == [[5000, 10.0], [10000, 20.0]] and rec["final_return"] == 20.0
+    assert rec["curve_full"] == [[5000, 30.0], [10000, 60.0]] and rec["final_return_full"] == 60.0
+    text = table_md(3, [rec], ["finger_spin"], ["selfdreamer"], SCALES["small"], env_steps=run.env_steps,
+                    period=3, background="none", mode="single", seeds=1, out=str(tmp_path), options=run.options)
+    assert "| Finger Spin | 20.0 ± 0.00 @ 12,000 (not finished); every frame kept: 60.0 ± 0.00 |" in text, text
+    assert "`train.eval_full=true`" in text and "P=1 input" in text
+    plain = dict(rec, curve_full=[], final_return_full=None, options=[])
+    text = table_md(3, [plain], ["finger_spin"], ["selfdreamer"], SCALES["small"], env_steps=run.env_steps,
+                    period=3, background="none", mode="single", seeds=1, out=str(tmp_path))
+    assert "every frame kept" not in text and "Options" not in text
 
 
 def test_mean_and_band_over_seeds_with_different_eval_steps():

@@ -6,7 +6,9 @@
         [--threads N] [--set KEY=VALUE ...] --out runs/table2 [--json F] [--report-only]
 
 Every cell x seed is its own resumable run folder under <out>/runs/<scale>[-distributed]/:
-re-running the command skips finished runs and resumes the others from their checkpoints.
+re-running the command skips finished runs and resumes the others from their checkpoints. A --set
+that changes what runs learn or how they are evaluated (an option, e.g. agent.mask_aware=true) is
+part of the folder names, so the same --out holds a table with and without it side by side.
 Writes <out>/table.md (the paper's layout, ours beside the paper's), <out>/results.json (one
 record per run) and <out>/curves.png, and prints the table. Exit status 0 when every run reached
 its budget, 1 when one failed, 2 for bad input, 130 when interrupted (re-run to resume).
@@ -66,7 +68,8 @@ def build_parser():
     p.add_argument("--threads", type=int, help="torch threads per run (train.threads; default: the CPU "
                    "count / --jobs when --jobs > 1, else torch's default)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="any config value for every run (repeatable; see common/config/)")
+                   help="any config value for every run (repeatable; see common/config/); one "
+                        "that changes what a run learns or how it is evaluated also names the run folders")
     p.add_argument("--out", required=True, help="output folder: run folders, table.md, results.json, curves.png")
     p.add_argument("--json", metavar="FILE", help="also write the records here")
     p.add_argument("--report-only", action="store_true",
@@ -141,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
                    edges=args.edges)
     states = [state(r, opts) for r in runs]
     print(f"Table {args.table}, scale {scale.name} ({first.env_steps:,} env steps per run), P={first.period}, "
-          f"background {first.background}, {opts.mode}: {len(runs)} runs ({len(tasks)} task(s) x {len(algos)} "
+          f"background {first.background}, {opts.mode}"
+          + (f", options {' '.join(first.options)}" if first.options else "") + f": {len(runs)} runs ({len(tasks)} task(s) x {len(algos)} "
           f"algorithm(s) x {args.seeds} seed(s)): {states.count('new')} new, {states.count('resume')} to resume, "
           f"{states.count('done')} done; --jobs {args.jobs}", flush=True)
     failed, status = set(), 0
@@ -172,11 +176,13 @@ def write_outputs(args, runs, opts, scale, tasks, algos, failed) -> None:
     write_json(os.path.join(args.out, "results.json"), records)
     write_json(args.json, records)
     text = table_md(args.table, records, tasks, algos, scale, env_steps=first.env_steps, period=first.period,
-                    background=first.background, mode=opts.mode, seeds=args.seeds, out=args.out)
+                    background=first.background, mode=opts.mode, seeds=args.seeds, out=args.out,
+                    options=first.options)
     with open(os.path.join(args.out, "table.md"), "w") as fh:
         fh.write(text)
     title = (f"Table {args.table} (P={first.period}{', natural backgrounds' if first.background != 'none' else ''}), "
-             f"scale {scale.name}: {first.env_steps:,} env steps per run, {opts.mode}")
+             f"scale {scale.name}: {first.env_steps:,} env steps per run, {opts.mode}"
+             + (f"; {' '.join(first.options)}" if first.options else ""))
     curves_png(os.path.join(args.out, "curves.png"), args.table, records, tasks, algos, title,
                paper_lines=scale.name == "paper")
     print("\n" + text, flush=True)

@@ -1,12 +1,19 @@
 """What a reproduction runs: the scales, and one Run per (task, algorithm, seed) of a table.
 
-A Run is a plain value: its folder name says its task, algorithm, P, background and seed, so runs
-of different tables (or scales) never share a folder, and the same command finds its runs again.
+A Run is a plain value: its folder name says its task, algorithm, P, background and seed, and the
+user's --set values that change what a run learns or how it is evaluated (its options), so runs of
+different tables, scales or options never share a folder, and the same command finds its runs
+again. A --set that a resume may change (the budget, threads, logging, ...: RESUMABLE in
+common/config/resume.py) is not an option: it leaves the folder name alone.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
+import re
+
+from selfdreamer.common.config.resume import resumable
 
 from . import paper_tables as paper
 
@@ -49,14 +56,36 @@ class Run:
     preset: str
     env_steps: int               # the budget (train.steps)
     overrides: tuple[str, ...]   # --set KEY=VALUE for the run's config
+    options: tuple[str, ...] = ()  # the user's --set KEY=VALUE that change what is learnt or evaluated
 
     @property
     def name(self) -> str:
         bg = "" if self.background == "none" else ".nat"
-        return f"{self.task}.{self.algo}.p{self.period}{bg}.seed{self.seed}"
+        return f"{self.task}.{self.algo}.p{self.period}{bg}.seed{self.seed}{option_tag(self.options)}"
 
     def folder(self, out: str) -> str:
         return os.path.join(out, "runs", self.scale, self.name)
+
+
+def options_of(overrides) -> tuple[str, ...]:
+    """The --set items that are options (not resumable), as `key=value`, sorted by key."""
+    items = {}
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if not resumable(key.strip()):
+            items[key.strip()] = f"{key.strip()}={value.strip()}"   # a later --set of a key wins
+    return tuple(items[k] for k in sorted(items))
+
+
+def option_tag(options: tuple[str, ...]) -> str:
+    """The folder-name suffix of a run's options: `.key=value+key=value`, or `.set-<hash>` when that
+    would be long or hold characters a file name should not."""
+    if not options:
+        return ""
+    text = "+".join(options)
+    if len(text) <= 80 and re.fullmatch(r"[A-Za-z0-9._=+-]+", text):
+        return "." + text
+    return ".set-" + hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
 def background_overrides(table: int, videos: str | None, eval_videos: str | None) -> tuple[str, list[str]]:
@@ -82,5 +111,5 @@ def plan(table: int, tasks: list[str], algos: list[str], seeds: int, scale: Scal
     sets += list(overrides)                    # the user's last: they win
     p = paper.TABLES[table]["period"] if period is None else period
     return [Run(table, task, algo, seed, p, label, scale.name, scale.preset,
-                scale.env_steps if env_steps is None else env_steps, tuple(sets))
+                scale.env_steps if env_steps is None else env_steps, tuple(sets), options_of(overrides))
             for task in tasks for algo in algos for seed in range(seeds)]

@@ -18,7 +18,9 @@ def _num(x: float) -> str:
     return f"{x:.0f}" if abs(x) >= 100 else f"{x:.1f}" if abs(x) >= 10 else f"{x:.2f}"
 
 
-def ours(c: dict) -> str:
+def ours(c: dict, full: dict | None = None) -> str:
+    """A cell of our numbers; with full (the cell of the full-observation evaluations, when there
+    are any), those follow as `; every frame kept: m ± s`."""
     if c["n"] == 0:
         return "—"
     lo, hi = c["env_steps_min"], c["env_steps_max"]
@@ -27,6 +29,10 @@ def ours(c: dict) -> str:
         text += f" ({c['n']}/{c['runs']} seeds)"
     if c["done"] < c["runs"]:
         text += " (not finished)"
+    if full and full["n"]:
+        text += f"; every frame kept: {_num(full['mean'])} ± {_num(full['std'])}"
+        if full["n"] < c["n"]:
+            text += f" ({full['n']}/{c['n']} seeds)"
     return text
 
 
@@ -48,7 +54,8 @@ def background_text(background: str) -> str:
 
 
 def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str], scale: Scale, *,
-             env_steps: int, period: int, background: str, mode: str, seeds: int, out: str) -> str:
+             env_steps: int, period: int, background: str, mode: str, seeds: int, out: str,
+             options: tuple[str, ...] = ()) -> str:
     t = paper.TABLES[table]
     lines = [f"# Table {table} reproduced: {t['caption']}", "",
              f"**Scale: {scale.name}**: {scale.about}. Budget {env_steps:,} env steps per run; "
@@ -59,7 +66,14 @@ def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str]
              f"preset `{scale.preset}`; seeds 0-{seeds - 1} ({seeds} per cell).",
              f"- Ours: mean ± std over seeds (numpy, ddof 0) of each run's final eval return (the policy's "
              f"mode, {scale.eval_eps} episode(s) per eval unless --set train.eval_eps), at the env steps "
-             f"reached (`@ N`).", ""]
+             f"reached (`@ N`)."]
+    if options:
+        lines.append(f"- Options (the --set values that define these runs, beyond the paper's setup): "
+                     f"{', '.join(f'`{o}`' for o in options)}.")
+    if any(r.get("final_return_full") is not None for r in records):
+        lines.append("- Every frame kept: the same evaluation episodes (same seeds) played with P=1 input "
+                     "(`train.eval_full`), while training data stays masked.")
+    lines.append("")
     head = ["Task"] + [f"{paper.ALGO_NAMES[a]} ({w})" for a in algos for w in ("ours", "paper")]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -68,7 +82,8 @@ def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str]
         for algo in algos:
             m, s = paper.paper_cell(table, task, algo)
             bold = (task, algo) in paper.BOLD[table]
-            row += [ours(cell(records, task, algo)), f"**{m} ± {s}**" if bold else f"{m} ± {s}"]
+            row += [ours(cell(records, task, algo), cell(records, task, algo, "final_return_full")),
+                    f"**{m} ± {s}**" if bold else f"{m} ± {s}"]
         lines.append("| " + " | ".join(row) + " |")
     counts = {k: sum(r["status"] == k for r in records) for k in ("done", "partial", "failed", "not started")}
     lines += ["", f"Runs: {', '.join(f'{v} {k}' for k, v in counts.items())} (of {len(records)}); "
@@ -94,7 +109,8 @@ def mean_band(curves: list[list[list[float]]]) -> tuple[np.ndarray, np.ndarray, 
 def curves_png(path: str, table: int, records: list[dict], tasks: list[str], algos: list[str],
                title: str, paper_lines: bool) -> None:
     """Eval return vs env steps, one panel per task, one colour per algorithm: the mean over seeds
-    and a band of ± one std; with paper_lines, the paper's final return as a dashed line."""
+    and a band of ± one std; the full-observation evaluations (train.eval_full), where there are
+    any, dotted in the same colour; with paper_lines, the paper's final return as a dashed line."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -109,6 +125,11 @@ def curves_png(path: str, table: int, records: list[dict], tasks: list[str], alg
                 steps, mean, std = mean_band(curves)
                 ax.plot(steps, mean, color=color, label=f"{name} (n={len(curves)})")
                 ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+            full = [r["curve_full"] for r in records
+                    if r["task"] == task and r["algo"] == algo and r.get("curve_full")]
+            if full:
+                steps, mean, _ = mean_band(full)
+                ax.plot(steps, mean, color=color, linestyle=":", label=f"{name}, every frame kept (n={len(full)})")
             if paper_lines:
                 ax.axhline(paper.paper_cell(table, task, algo)[0], color=color, linestyle="--", linewidth=1)
         ax.set_title(paper.TASK_NAMES.get(task, task))
