@@ -130,10 +130,17 @@ def _batch_main(index: int, store_root: str, replay_args: dict, batch: int, leng
     shms: list[shared_memory.SharedMemory] = []
     views: list[dict[str, np.ndarray]] = []
     sample_s = 0.0
+    free: list[int] = []        # slots taken off free_q while there was nothing to sample, in order
     try:
         while not done.is_set():
-            if not replay.can_sample(length):
-                done.wait(0.05)
+            if not replay.can_sample(length):      # read free_q even so: a None there is the stop
+                try:
+                    item = free_q.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                if item is None:
+                    break
+                free.append(item)
                 continue
             if not shms:                                    # shapes are known once data is: make the slots
                 layout = slot_layout(replay.sample(batch, length, rng))
@@ -142,10 +149,13 @@ def _batch_main(index: int, store_root: str, replay_args: dict, batch: int, leng
                     shms.append(shm)
                     views.append(slot_views(shm.buf, layout))
                 conn.send(("slots", [s.name for s in shms], layout))
-            try:
-                slot = free_q.get(timeout=0.1)
-            except queue.Empty:
-                continue
+            if free:
+                slot = free.pop(0)
+            else:
+                try:
+                    slot = free_q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
             if slot is None:
                 break
             t0 = time.perf_counter()

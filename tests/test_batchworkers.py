@@ -126,6 +126,29 @@ def test_nothing_to_sample_gives_none_not_a_hang(tmp_path, workers):
     assert source.counters()["policy_steps_added"] == 0
 
 
+def test_a_worker_with_nothing_to_sample_stops_when_asked_not_when_killed(tmp_path):
+    ChunkStore(str(tmp_path / "store"))
+    source = BatchWorkers(2, str(tmp_path / "store"), BATCH, LENGTH, 2, seed=0)
+    assert wait_for(source.synced)
+    procs = [w.proc for w in source._workers]
+    t0 = time.monotonic()
+    source.close(timeout=3.0)
+    assert time.monotonic() - t0 < 2.0
+    assert [p.exitcode for p in procs] == [0, 0]           # ended by the stop, not terminated
+
+
+def test_slots_held_while_there_was_nothing_to_sample_still_carry_batches(tmp_path, workers):
+    store = ChunkStore(str(tmp_path / "store"))
+    source = workers(n=1, depth=3)
+    assert wait_for(source.synced)
+    assert source.get(timeout=0.3) is None                 # the worker has taken its free slots off the queue
+    fill(store, range(2))
+    got = [source.get(timeout=30.0) for _ in range(7)]     # more than the depth: every slot comes back
+    assert all(b is not None for b in got)
+    for b in got:
+        check_batch(b)
+
+
 def test_zero_batch_workers_is_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="cloud.batch_workers"):
         BatchWorkers(0, str(tmp_path / "store"), BATCH, LENGTH, 2, seed=0)
