@@ -43,6 +43,7 @@ import time
 from selfdreamer.common.config import ConfigError, check_device
 from selfdreamer.common.config import cli
 from selfdreamer.common.config.net import check_secure_endpoints, session_kwargs
+from selfdreamer.common.runlock import RunLock
 from selfdreamer.protocol.session import TransportError
 
 log = logging.getLogger("selfdreamer.cloud")
@@ -181,6 +182,7 @@ def main(argv=None) -> int:
         cli.setup_logging(args.log_level, name=f"rank{placement.rank} %(name)s")
         return follower_main(args, placement)
     cli.setup_logging(args.log_level)
+    lock = None
     try:
         cfg = build_config(args, placement)          # everything is checked before anything is written
         check_device(cfg.train.device)
@@ -188,11 +190,16 @@ def main(argv=None) -> int:
         ident = load_cloud_identity(cfg.transport.secure) if cfg.transport.secure else None
         spec = session_spec(cfg, ident)
         signer = make_signer(ident) if ident is not None else None
+        lock = RunLock(cfg.cloud.logdir, "selfdreamer-cloud")   # one program per run folder
         cfg, resumed = run_config(args, cfg, placement)
+        if args.new_run:
+            lock.renew()                             # the old folder (and its lock) moved aside
         ranks.check_devices(cfg.train.device, placement.local_world if placement else cfg.cloud.learners)
         if resumed:
             log.info("resuming the run in %s with its saved config.yaml", cfg.cloud.logdir)
     except (ConfigError, ValueError, TransportError, OSError) as exc:
+        if lock is not None:
+            lock.release()
         return cli.fail("selfdreamer-cloud", exc)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -238,6 +245,7 @@ def main(argv=None) -> int:
     finally:
         if group is not None:
             group.close(clean=clean)
+        lock.release()
 
 
 def first_line(exc: BaseException) -> str:

@@ -47,6 +47,7 @@ from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import Config, load_config  # noqa: F401  (load_config: tests read saved configs)
 from selfdreamer.common.metrics import MetricsLogger
+from selfdreamer.common.runlock import RunLock
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
 from selfdreamer.edge.envs import make_env
 from selfdreamer.edge.episode import EpisodeMeta
@@ -389,13 +390,17 @@ def _fmt(value) -> str:
 def train(cfg: Config, logdir: str, echo: bool = True, overrides: list[str] = (), command=None,
           new_run: bool = False) -> dict:
     """Run (or resume) a single-process training run in `logdir`; returns its summary. ConfigError
-    before anything is written when a resume would change what the run learns."""
-    cfg, resumed = prepare_logdir(logdir, cfg, overrides, command=command, new_run=new_run)
-    trainer = Trainer(cfg, logdir, echo=echo)
-    try:
-        summary = trainer.run()
-    finally:
-        trainer.close()
+    before anything is written when a resume would change what the run learns, or when another
+    program holds the folder (RunInUse)."""
+    with RunLock(logdir, "selfdreamer-train") as lock:
+        cfg, resumed = prepare_logdir(logdir, cfg, overrides, command=command, new_run=new_run)
+        if new_run:
+            lock.renew()                             # the old folder (and its lock) moved aside
+        trainer = Trainer(cfg, logdir, echo=echo)
+        try:
+            summary = trainer.run()
+        finally:
+            trainer.close()
     summary["resumed"] = resumed
     return summary
 

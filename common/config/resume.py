@@ -25,6 +25,8 @@ import yaml
 from .load import config_to_dict, load_config, read_yaml, save_config
 from .schema import Config, ConfigError
 
+LOCK = "run.lock"                      # common/runlock.py's: a folder holding only it is empty
+
 log = logging.getLogger(__name__)
 CONFIG, HISTORY = "config.yaml", "config-history.yaml"
 # what a resumed run may change: where and how long it runs, not what it learns
@@ -68,7 +70,7 @@ def open_run(logdir: str, fresh: Config, command: Command, *, program: str,
              new_run: bool = False) -> tuple[Config, bool]:
     """The run's config (saved for a new run; saved + allowed changes on resume) and whether it resumes."""
     path = os.path.join(logdir, CONFIG)
-    if new_run and os.path.isdir(logdir) and os.listdir(logdir):
+    if new_run and os.path.isdir(logdir) and set(os.listdir(logdir)) - {LOCK}:
         moved = f"{logdir.rstrip(os.sep)}.prev-{datetime.datetime.now():%Y%m%d-%H%M%S}"
         os.rename(logdir, moved)
         print(f"{program}: --new-run: moved the previous run to {moved}", flush=True)
