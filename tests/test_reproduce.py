@@ -78,6 +78,12 @@ def run_main(argv, capsys):
     (["--table", "1", "--set", "train.batch=-3"], "train.batch"),
     (["--table", "1", "--set", "train.steps=5"], "--set train.steps: every run sets it from --env-steps"),
     (["--table", "x"], "--table: invalid int value"),
+    (["--table", "3", "--vary", "agent.mask_aware"], "--vary 'agent.mask_aware': not KEY=VALUE"),
+    (["--table", "3", "--vary", "train.threads=2"], "--vary train.threads: a resume may change it"),
+    (["--table", "3", "--vary", "agent.algo=tpc"], "--vary agent.algo: every run sets it from --algos"),
+    (["--table", "3", "--vary", "agent.act.reduction=max"], "agent.act.reduction: 'max' is not a choice"),
+    (["--table", "3", "--vary", "agent.mask_aware=true", "--vary", "agent.mask_aware=true"],
+     "--vary: given twice: agent.mask_aware=true"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path):
     rc, cap = run_main(argv + ["--out", str(tmp_path / "out")], capsys)
@@ -147,6 +153,37 @@ def test_full_observation_evaluations_in_records_and_table(tmp_path):
     text = table_md(3, [plain], ["finger_spin"], ["selfdreamer"], SCALES["small"], env_steps=run.env_steps,
                     period=3, background="none", mode="single", seeds=1, out=str(tmp_path))
     assert "every frame kept" not in text and "Options" not in text
+
+
+def test_vary_puts_each_variant_beside_the_tables_own_setup(tmp_path):
+    runs = plan(3, ["finger_spin"], ["dreamerpro", "selfdreamer"], 2, SCALES["small"],
+                overrides=["train.eval_full=true"], variants=["agent.mask_aware=true", "agent.act.reduction=sum"])
+    assert [(r.algo, r.variant, r.seed) for r in runs[:6]] == [
+        ("dreamerpro", v, s) for v in ("", "agent.mask_aware=true", "agent.act.reduction=sum") for s in (0, 1)]
+    assert len(runs) == 12 and len({r.name for r in runs}) == 12
+    plain, aware = runs[6], runs[8]
+    assert plain.name == "finger_spin.selfdreamer.p3.seed0.train.eval_full=true"
+    assert aware.name == "finger_spin.selfdreamer.p3.seed0.agent.mask_aware=true+train.eval_full=true"
+    assert aware.overrides[-1] == "agent.mask_aware=true" and aware.overrides[:-1] == plain.overrides
+    # the same folders as a plain table of the option, so runs made either way are found again
+    alone = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"],
+                 overrides=["train.eval_full=true", "agent.mask_aware=true"])[0]
+    assert alone.name == aware.name
+
+    opts = Options(out=str(tmp_path))
+    for run, finals in ((plain, (10.0, 40.0)), (aware, (30.0, 50.0))):
+        logger = MetricsLogger(tmp_path / "runs" / "small" / run.name, tensorboard=False)
+        logger.write({"env_step": 5000, "eval_return": finals[0], "eval_return_full": finals[1]})
+        logger.close()
+    records = [record(r, opts) for r in (plain, aware)]
+    assert [r["variant"] for r in records] == ["", "agent.mask_aware=true"]
+    text = table_md(3, records, ["finger_spin"], ["selfdreamer"], SCALES["small"], env_steps=plain.env_steps,
+                    period=3, background="none", mode="single", seeds=1, out=str(tmp_path),
+                    options=plain.options, variants=("agent.mask_aware=true",))
+    assert "| Task | SelfDreamer (ours) | SelfDreamer (ours, agent.mask_aware=true) | SelfDreamer (paper) |" in text
+    assert ("| Finger Spin | 10.0 ± 0.00 @ 5,000 (not finished); every frame kept: 40.0 ± 0.00 | "
+            "30.0 ± 0.00 @ 5,000 (not finished); every frame kept: 50.0 ± 0.00 | **813 ± 110** |") in text, text
+    assert "Variants (--vary): `agent.mask_aware=true`" in text
 
 
 def test_mean_and_band_over_seeds_with_different_eval_steps():

@@ -3,12 +3,15 @@
     selfdreamer-bench reproduce --table 2 [--tasks T ...] [--algos A ...] [--seeds 3]
         [--scale paper|small|debug] [--env-steps N] [--jobs J] [--device cuda] [--distributed]
         [--edges K] [--period P] [--background-dir DIR] [--eval-background-dir DIR]
-        [--threads N] [--set KEY=VALUE ...] --out runs/table2 [--json F] [--report-only]
+        [--threads N] [--set KEY=VALUE ...] [--vary KEY=VALUE ...] --out runs/table2 [--json F]
+        [--report-only]
 
 Every cell x seed is its own resumable run folder under <out>/runs/<scale>[-distributed]/:
 re-running the command skips finished runs and resumes the others from their checkpoints. A --set
 that changes what runs learn or how they are evaluated (an option, e.g. agent.mask_aware=true) is
-part of the folder names, so the same --out holds a table with and without it side by side.
+part of the folder names, so the same --out holds a table with and without it side by side;
+--vary KEY=VALUE runs every cell also with that value (one variant per --vary) and sets each
+variant's column and curve beside the plain one: an option against the default in one table.
 Writes <out>/table.md (the paper's layout, ours beside the paper's), <out>/results.json (one
 record per run) and <out>/curves.png, and prints the table. Exit status 0 when every run reached
 its budget, 1 when one failed, 2 for bad input, 130 when interrupted (re-run to resume).
@@ -25,7 +28,7 @@ from selfdreamer.common.config.agent import ALGOS
 from selfdreamer.common.config.tasks import canonical_task
 
 from . import paper_tables as paper
-from .plan import SCALES, plan
+from .plan import SCALES, options_of, plan
 from .report import curves_png, table_md
 from .results import record
 from .runner import Options, run_all, state
@@ -70,6 +73,10 @@ def build_parser():
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="any config value for every run (repeatable; see common/config/); one "
                         "that changes what a run learns or how it is evaluated also names the run folders")
+    p.add_argument("--vary", dest="variants", action="append", default=[], metavar="KEY=VALUE",
+                   help="also run every cell with this config value, as a column and curve of its own beside "
+                        "the table's setup (repeatable: one variant each; a key that changes what a run learns "
+                        "or how it is evaluated)")
     p.add_argument("--out", required=True, help="output folder: run folders, table.md, results.json, curves.png")
     p.add_argument("--json", metavar="FILE", help="also write the records here")
     p.add_argument("--report-only", action="store_true",
@@ -115,10 +122,20 @@ def check(args) -> tuple[list[str], list[str]]:
             raise BadInput(f"{flag}: Table {args.table} has no natural backgrounds (allowed: with --table 4)")
         if value and not os.path.isdir(value):
             raise BadInput(f"{flag}: {value!r} is not a directory (allowed: a folder of video files)")
-    for item in args.overrides:
-        key = item.split("=", 1)[0].strip()
-        if key in PLANNED:
-            raise BadInput(f"--set {key}: every run sets it from {PLANNED[key]} (allowed: other keys)")
+    for flag, items in (("--set", args.overrides), ("--vary", args.variants)):
+        for item in items:
+            key = item.split("=", 1)[0].strip()
+            if key in PLANNED:
+                raise BadInput(f"{flag} {key}: every run sets it from {PLANNED[key]} (allowed: other keys)")
+    for item in args.variants:
+        key, eq, _ = item.partition("=")
+        if not eq:
+            raise BadInput(f"--vary {item!r}: not KEY=VALUE (allowed: e.g. --vary agent.mask_aware=true)")
+        if not options_of([item]):
+            raise BadInput(f"--vary {key.strip()}: a resume may change it, so runs with and without it would share "
+                           f"a folder (allowed: keys that change what a run learns or how it is evaluated)")
+    if len(set(args.variants)) < len(args.variants):
+        raise BadInput(f"--vary: given twice: {', '.join(sorted({v for v in args.variants if args.variants.count(v) > 1}))}")
     if args.device:
         check_device(args.device)
     return tasks, algos
@@ -134,10 +151,12 @@ def main(argv: list[str] | None = None) -> int:
             max(1, (os.cpu_count() or 1) // args.jobs) if args.jobs > 1 else 0)
         runs = plan(args.table, tasks, algos, args.seeds, scale, env_steps=args.env_steps, period=args.period,
                     videos=args.background_dir, eval_videos=args.eval_background_dir, threads=threads,
-                    overrides=args.overrides)
-        first = runs[0]                 # one whole config, so that a bad --set stops us here
-        load_config(first.preset, overrides=[f"env.task={first.task}", f"agent.algo={first.algo}",
-                                             f"env.mask_period={first.period}", *first.overrides])
+                    overrides=args.overrides, variants=args.variants)
+        first = runs[0]
+        for run in runs:                # whole configs, so that a bad --set or --vary stops us here
+            if run.seed == 0 and run.task == first.task:
+                load_config(run.preset, overrides=[f"env.task={run.task}", f"agent.algo={run.algo}",
+                                                   f"env.mask_period={run.period}", *run.overrides])
     except (BadInput, ConfigError) as exc:
         return cli.fail(PROG, exc)
     opts = Options(out=args.out, mode="distributed" if args.distributed else "single", device=args.device,
@@ -145,8 +164,11 @@ def main(argv: list[str] | None = None) -> int:
     states = [state(r, opts) for r in runs]
     print(f"Table {args.table}, scale {scale.name} ({first.env_steps:,} env steps per run), P={first.period}, "
           f"background {first.background}, {opts.mode}"
-          + (f", options {' '.join(first.options)}" if first.options else "") + f": {len(runs)} runs ({len(tasks)} task(s) x {len(algos)} "
-          f"algorithm(s) x {args.seeds} seed(s)): {states.count('new')} new, {states.count('resume')} to resume, "
+          + (f", options {' '.join(first.options)}" if first.options else "")
+          + (f", variants {' '.join(args.variants)}" if args.variants else "")
+          + f": {len(runs)} runs ({len(tasks)} task(s) x {len(algos)} algorithm(s) x "
+          + (f"{1 + len(args.variants)} variant(s) x " if args.variants else "")
+          + f"{args.seeds} seed(s)): {states.count('new')} new, {states.count('resume')} to resume, "
           f"{states.count('done')} done; --jobs {args.jobs}", flush=True)
     failed, status = set(), 0
     if not args.report_only:
@@ -177,14 +199,15 @@ def write_outputs(args, runs, opts, scale, tasks, algos, failed) -> None:
     write_json(args.json, records)
     text = table_md(args.table, records, tasks, algos, scale, env_steps=first.env_steps, period=first.period,
                     background=first.background, mode=opts.mode, seeds=args.seeds, out=args.out,
-                    options=first.options)
+                    options=first.options, variants=tuple(args.variants))
     with open(os.path.join(args.out, "table.md"), "w") as fh:
         fh.write(text)
     title = (f"Table {args.table} (P={first.period}{', natural backgrounds' if first.background != 'none' else ''}), "
              f"scale {scale.name}: {first.env_steps:,} env steps per run, {opts.mode}"
-             + (f"; {' '.join(first.options)}" if first.options else ""))
+             + (f"; {' '.join(first.options)}" if first.options else "")
+             + (f"; vary {' '.join(args.variants)}" if args.variants else ""))
     curves_png(os.path.join(args.out, "curves.png"), args.table, records, tasks, algos, title,
-               paper_lines=scale.name == "paper")
+               paper_lines=scale.name == "paper", variants=tuple(args.variants))
     print("\n" + text, flush=True)
     print(f"wrote {os.path.join(args.out, 'table.md')}, results.json, curves.png"
           + (f" and {args.json}" if args.json else ""), flush=True)

@@ -57,6 +57,7 @@ class Run:
     env_steps: int               # the budget (train.steps)
     overrides: tuple[str, ...]   # --set KEY=VALUE for the run's config
     options: tuple[str, ...] = ()  # the user's --set KEY=VALUE that change what is learnt or evaluated
+    variant: str = ""              # the --vary KEY=VALUE this run adds to the table's setup ("": none)
 
     @property
     def name(self) -> str:
@@ -102,14 +103,18 @@ def background_overrides(table: int, videos: str | None, eval_videos: str | None
 
 def plan(table: int, tasks: list[str], algos: list[str], seeds: int, scale: Scale, *,
          env_steps: int | None = None, period: int | None = None, videos: str | None = None,
-         eval_videos: str | None = None, threads: int = 0, overrides: list[str] = ()) -> list[Run]:
-    """Every run of the table, task-major in the paper's order, then algorithm, then seed."""
+         eval_videos: str | None = None, threads: int = 0, overrides: list[str] = (),
+         variants: list[str] = ()) -> list[Run]:
+    """Every run of the table, task-major in the paper's order, then algorithm, then variant (the
+    table's setup, then each --vary item over it), then seed."""
     label, bg_sets = background_overrides(table, videos, eval_videos)
     sets = [f"env.render={scale.render}", f"train.eval_every={scale.eval_every}",
             f"train.eval_eps={scale.eval_eps}", *bg_sets]
     sets += [f"train.threads={threads}"] if threads else []
     sets += list(overrides)                    # the user's last: they win
     p = paper.TABLES[table]["period"] if period is None else period
+    extra = {v: [v] if v else [] for v in ("", *variants)}
     return [Run(table, task, algo, seed, p, label, scale.name, scale.preset,
-                scale.env_steps if env_steps is None else env_steps, tuple(sets), options_of(overrides))
-            for task in tasks for algo in algos for seed in range(seeds)]
+                scale.env_steps if env_steps is None else env_steps, tuple(sets + extra[v]),
+                options_of([*overrides, *extra[v]]), v)
+            for task in tasks for algo in algos for v in extra for seed in range(seeds)]

@@ -55,7 +55,9 @@ def background_text(background: str) -> str:
 
 def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str], scale: Scale, *,
              env_steps: int, period: int, background: str, mode: str, seeds: int, out: str,
-             options: tuple[str, ...] = ()) -> str:
+             options: tuple[str, ...] = (), variants: tuple[str, ...] = ()) -> str:
+    """The paper's layout: a row per task; per algorithm our column (then one per --vary variant)
+    and the paper's."""
     t = paper.TABLES[table]
     lines = [f"# Table {table} reproduced: {t['caption']}", "",
              f"**Scale: {scale.name}**: {scale.about}. Budget {env_steps:,} env steps per run; "
@@ -63,18 +65,23 @@ def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str]
              f"- The paper's numbers: {paper.SOURCE}, Table {table} (final return, mean ± std over runs).",
              f"- Setting: {period_text(table, period)}; background: {background_text(background)}; "
              f"mode: {MODES[mode]}; "
-             f"preset `{scale.preset}`; seeds 0-{seeds - 1} ({seeds} per cell).",
+             f"preset `{scale.preset}`; " + (f"seeds 0-{seeds - 1} ({seeds} per cell)." if seeds > 1 else "seed 0 (1 per cell)."),
              f"- Ours: mean ± std over seeds (numpy, ddof 0) of each run's final eval return (the policy's "
              f"mode, {scale.eval_eps} episode(s) per eval unless --set train.eval_eps), at the env steps "
              f"reached (`@ N`)."]
     if options:
         lines.append(f"- Options (the --set values that define these runs, beyond the paper's setup): "
                      f"{', '.join(f'`{o}`' for o in options)}.")
+    if variants:
+        lines.append(f"- Variants (--vary): {', '.join(f'`{v}`' for v in variants)}, each over the same setup "
+                     f"and seeds as the plain `ours` column beside it.")
     if any(r.get("final_return_full") is not None for r in records):
         lines.append("- Every frame kept: the same evaluation episodes (same seeds) played with P=1 input "
                      "(`train.eval_full`), while training data stays masked.")
     lines.append("")
-    head = ["Task"] + [f"{paper.ALGO_NAMES[a]} ({w})" for a in algos for w in ("ours", "paper")]
+    columns = ("", *variants)
+    head = ["Task"] + [f"{paper.ALGO_NAMES[a]} ({w})" for a in algos
+                       for w in [*(f"ours, {v}" if v else "ours" for v in columns), "paper"]]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
     for task in tasks:
@@ -82,8 +89,9 @@ def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str]
         for algo in algos:
             m, s = paper.paper_cell(table, task, algo)
             bold = (task, algo) in paper.BOLD[table]
-            row += [ours(cell(records, task, algo), cell(records, task, algo, "final_return_full")),
-                    f"**{m} ± {s}**" if bold else f"{m} ± {s}"]
+            row += [ours(cell(records, task, algo, variant=v), cell(records, task, algo, "final_return_full", v))
+                    for v in columns]
+            row.append(f"**{m} ± {s}**" if bold else f"{m} ± {s}")
         lines.append("| " + " | ".join(row) + " |")
     counts = {k: sum(r["status"] == k for r in records) for k in ("done", "partial", "failed", "not started")}
     lines += ["", f"Runs: {', '.join(f'{v} {k}' for k, v in counts.items())} (of {len(records)}); "
@@ -106,37 +114,52 @@ def mean_band(curves: list[list[list[float]]]) -> tuple[np.ndarray, np.ndarray, 
     return steps, np.nanmean(rows, axis=0), np.nanstd(rows, axis=0)
 
 
+VARIANT_STYLES = ("-", "--", "-.", (0, (5, 1, 1, 1, 1, 1)))
+VARIANT_MARKERS = ("", "o", "s", "^")
+
+
 def curves_png(path: str, table: int, records: list[dict], tasks: list[str], algos: list[str],
-               title: str, paper_lines: bool) -> None:
-    """Eval return vs env steps, one panel per task, one colour per algorithm: the mean over seeds
-    and a band of ± one std; the full-observation evaluations (train.eval_full), where there are
-    any, dotted in the same colour; with paper_lines, the paper's final return as a dashed line."""
+               title: str, paper_lines: bool, variants: tuple[str, ...] = ()) -> None:
+    """Eval return vs env steps, one panel per task, one colour per algorithm (a line style per
+    --vary variant, the table's own setup solid): the mean over seeds and a band of ± one std; the
+    full-observation evaluations (train.eval_full), where there are any, dotted in the same colour;
+    with paper_lines, the paper's final return as a thin dashed line."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     cols = min(3, len(tasks))
     rows = -(-len(tasks) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    fulls = any(r.get("curve_full") for r in records)
+    entries = len(algos) * (1 + len(variants)) * (2 if fulls else 1)   # legend lines of a panel, at most
+    below = entries > 2                      # then the legend goes under its panel, not over the curves
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, (3.2 + (0.2 * entries + 0.3 if below else 0)) * rows),
+                             squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         for algo in algos:
-            curves = [r["curve"] for r in records if r["task"] == task and r["algo"] == algo and r["curve"]]
-            color, name = COLORS.get(algo), paper.ALGO_NAMES[algo]
-            if curves:
-                steps, mean, std = mean_band(curves)
-                ax.plot(steps, mean, color=color, label=f"{name} (n={len(curves)})")
-                ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
-            full = [r["curve_full"] for r in records
-                    if r["task"] == task and r["algo"] == algo and r.get("curve_full")]
-            if full:
-                steps, mean, _ = mean_band(full)
-                ax.plot(steps, mean, color=color, linestyle=":", label=f"{name}, every frame kept (n={len(full)})")
+            color = COLORS.get(algo)
+            for i, v in enumerate(("", *variants)):
+                rs = [r for r in records if r["task"] == task and r["algo"] == algo and r.get("variant", "") == v]
+                name = paper.ALGO_NAMES[algo] + (f", {v}" if v else "")
+                curves = [r["curve"] for r in rs if r["curve"]]
+                if curves:
+                    steps, mean, std = mean_band(curves)
+                    ax.plot(steps, mean, color=color, linestyle=VARIANT_STYLES[i % len(VARIANT_STYLES)],
+                            label=f"{name} (n={len(curves)})")
+                    ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2 / (1 + i), linewidth=0)
+                full = [r["curve_full"] for r in rs if r.get("curve_full")]
+                if full:
+                    steps, mean, _ = mean_band(full)
+                    ax.plot(steps, mean, color=color, linestyle=":", marker=VARIANT_MARKERS[i % len(VARIANT_MARKERS)],
+                            markersize=4, label=f"{name}, every frame kept (n={len(full)})")
             if paper_lines:
                 ax.axhline(paper.paper_cell(table, task, algo)[0], color=color, linestyle="--", linewidth=1)
         ax.set_title(paper.TASK_NAMES.get(task, task))
         ax.set_xlabel("env steps")
         ax.set_ylabel("eval return")
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
+        if ax.get_legend_handles_labels()[0] and below:
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
+        elif ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="best")
     for ax in list(axes.flat)[len(tasks):]:
         ax.set_visible(False)

@@ -5,7 +5,8 @@ budget (train.steps), env_steps (reached), status (done, partial, failed, not st
 ([[env_step, eval return], ...]), final_return (the last point of the curve, at env_steps
 reached when done), final_env_step, curve_full and final_return_full (the same with every frame
 kept, with train.eval_full; else [] and None), options (the user's --set values that define the
-run: plan.py), paper ([mean, std] the paper reports), run_dir.
+run: plan.py), variant (its --vary item, "" for the table's own setup), paper ([mean, std] the
+paper reports), run_dir.
 """
 from __future__ import annotations
 
@@ -77,14 +78,14 @@ def record(run: Run, opts: Options, failed: bool = False) -> dict:
             "curve": [[s, r] for s, r in curve], "final_return": curve[-1][1] if curve else None,
             "final_env_step": curve[-1][0] if curve else None,
             "curve_full": [[s, r] for s, r in full], "final_return_full": full[-1][1] if full else None,
-            "options": list(run.options),
+            "options": list(run.options), "variant": run.variant,
             "paper": list(paper.paper_cell(run.table, run.task, run.algo)), "run_dir": path}
 
 
-def cell(records: list[dict], task: str, algo: str, key: str = "final_return") -> dict:
-    """Mean and std (numpy's, ddof 0) over seeds of the final returns of one (task, algo); key
-    "final_return_full": of the full-observation evaluations."""
-    rs = [r for r in records if r["task"] == task and r["algo"] == algo]
+def cell(records: list[dict], task: str, algo: str, key: str = "final_return", variant: str = "") -> dict:
+    """Mean and std (numpy's, ddof 0) over seeds of the final returns of one (task, algo, variant);
+    key "final_return_full": of the full-observation evaluations."""
+    rs = [r for r in records if r["task"] == task and r["algo"] == algo and r.get("variant", "") == variant]
     finals = [r[key] for r in rs if r.get(key) is not None]
     steps = [r["env_steps"] for r in rs if r.get(key) is not None]
     return {"runs": len(rs), "n": len(finals), "done": sum(r["status"] == "done" for r in rs),
