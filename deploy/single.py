@@ -22,7 +22,9 @@ The logdir holds config.yaml (written at the start; a later start with the same 
 the saved config is used, the replay is rebuilt from store/, the learner, counters and RNG come
 from checkpoint.pt, in the cloud's layout: cloud/checkpoint.py), metrics.jsonl, tb/ (TensorBoard)
 and store/. An interrupted episode is lost, as an edge's unsent episode would be; env_step counts
-only what the store holds.
+only what the store holds. The episodes stored after the last checkpoint are kept but the updates
+made on them are not, so a resumed run first makes the updates its stored policy steps are due
+(Trainer.catch_up), and its train ratio does not depend on where it was stopped.
 """
 from __future__ import annotations
 
@@ -230,7 +232,8 @@ class Trainer:
                 "policy_steps": stored, "env_steps": stored * self.cfg.env.action_repeat,
                 "next_eval": self.next_eval, "run_id": RUN_ID, "time": time.time(),
                 "pretrain_done": self.pretrain_done, "last_eval": self.last_eval,
-                "last_eval_step": self.last_eval_step, "replay": self.replay.counters()}
+                "last_eval_step": self.last_eval_step, "replay": self.replay.counters(),
+                "policy_steps_trained": self.policy_steps}   # with the running episode's: catch_up()
         save_run(self.logdir, {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta,
                  keep=self.cfg.cloud.keep_checkpoints)
         self.next_checkpoint = self.learner.updates + self.cfg.train.checkpoint_every
@@ -247,6 +250,23 @@ class Trainer:
             self._window.updates += 1
             if self.learner.updates >= self.next_checkpoint:
                 self.save()
+
+    def catch_up(self) -> int:
+        """The updates a resumed run owes: a stop between checkpoints (Ctrl-C, a kill, a crash) keeps
+        every episode stored since the last checkpoint but not the updates made on them, so the run
+        resumes with fewer updates than its policy steps call for. Make them now, before acting on,
+        so that a run's train ratio does not depend on where it was interrupted. Returns how many."""
+        trained = (self.resumed_from or {}).get("policy_steps_trained")
+        if trained is None or not self.pretrained:          # not resumed, or a checkpoint from before the key
+            return 0
+        t = self.cfg.train
+        due = t.train_steps * (self.policy_steps // t.train_every - int(trained) // t.train_every)
+        if due > 0:
+            self._say(f"catching up {due} updates on the {self.policy_steps - int(trained)} policy steps "
+                      f"stored after the checkpoint")
+            self.train_updates(due)
+        self.resumed_from = dict(self.resumed_from, policy_steps_trained=self.policy_steps)
+        return max(due, 0)
 
     @property
     def pretrained(self) -> bool:
@@ -311,6 +331,7 @@ class Trainer:
         while not self.pretrained:
             self.pretrain_done += 1          # counted first, so a checkpoint inside includes it
             self.train_updates(1)
+        self.catch_up()
         self.weights.acting = True                     # the learner's policy, sampled
         while self.env_step < t.steps:
             if self.env_step >= self.next_eval:

@@ -152,6 +152,24 @@ def test_a_crash_during_pretraining_resumes_only_the_remaining_updates(tmp_path,
     assert summary["updates"] == 4 + (60 - 40) // 2 // 5
 
 
+def test_a_run_stopped_between_checkpoints_catches_up_the_updates_it_lost(tmp_path, monkeypatch, capsys):
+    logdir = str(tmp_path / "run")
+    first = single.train(tiny(60, "train.checkpoint_every=1000"), logdir, echo=False)   # checkpoint at 60 only
+    assert first["updates"] == 2 + (60 - 40) // 2 // 5
+    monkeypatch.setattr(single.Trainer, "save", lambda self: None)    # then a stop that saves nothing:
+    lost = single.train(tiny(140), logdir, echo=False, overrides=["train.steps=140"])   # episodes stored, updates lost
+    monkeypatch.undo()
+    uninterrupted = 2 + (140 - 40) // 2 // 5
+    assert lost["updates"] == uninterrupted and lost["env_step"] == 140
+    assert load_checkpoint(os.path.join(logdir, "checkpoint.pt"))[1]["updates"] == first["updates"]
+    capsys.readouterr()
+    resumed = single.train(tiny(140), logdir, echo=True, overrides=["train.steps=140"])   # at its budget: catch up
+    assert resumed["updates"] == uninterrupted and resumed["env_step"] == 140
+    assert f"catching up {uninterrupted - first['updates']} updates on the 40 policy steps" in capsys.readouterr().err
+    again = single.train(tiny(160), logdir, echo=False, overrides=["train.steps=160"])   # nothing owed: as usual
+    assert again["updates"] == 2 + (160 - 40) // 2 // 5
+
+
 def test_resume_reads_the_cloud_layout_and_refuses_the_old_single_loop_one(tmp_path):
     logdir = str(tmp_path / "run")
     first = single.train(tiny(80), logdir, echo=False)
