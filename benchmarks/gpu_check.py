@@ -137,16 +137,19 @@ def _started(log_path: str) -> bool:
         return False
 
 
-def stop(proc: subprocess.Popen | None, grace_s: float) -> int | None:
-    """SIGTERM to the process (it stops its own workers in order), then SIGKILL to its whole
-    process group after grace_s or once it has exited; its exit status."""
+def stop(proc: subprocess.Popen | None, grace_s: float, term: bool = True) -> int | None:
+    """SIGTERM to the process (it stops its own workers in order; term=False: it has had its
+    SIGTERM already), then SIGKILL to its whole process group after grace_s or once it has exited;
+    its exit status. One SIGTERM only: Python restores the default action when it finalises, so a
+    second one that lands while the process is exiting kills it (-15) after a clean stop."""
     if proc is None:
         return None
-    if proc.poll() is None:
+    if proc.poll() is None and term:
         try:
             os.kill(proc.pid, signal.SIGTERM)
         except ProcessLookupError:
             pass
+    if proc.poll() is None:
         try:
             proc.wait(grace_s)
         except subprocess.TimeoutExpired:
@@ -379,7 +382,8 @@ def run_stack(args, work: str, budget: Budget) -> dict:
             if e.poll() is None:
                 e.send_signal(signal.SIGTERM)
         t_term = time.monotonic()
-        facts["edge_exits"] = [stop(e, max(1.0, STOP_S / 3 - (time.monotonic() - t_term))) for e in edges]
+        facts["edge_exits"] = [stop(e, max(1.0, STOP_S / 3 - (time.monotonic() - t_term)), term=False)
+                               for e in edges]
         facts["edge_started"] = [_started(os.path.join(work, f"edge-{i}.log")) for i in range(1, len(edges) + 1)]
         facts["cloud_exit"] = stop(cloud, STOP_S)
     facts["records"] = stats_records(logdir)
