@@ -251,22 +251,20 @@ class Trainer:
             if self.learner.updates >= self.next_checkpoint:
                 self.save()
 
-    def catch_up(self) -> int:
+    def catch_up(self) -> None:
         """The updates a resumed run owes: a stop between checkpoints (Ctrl-C, a kill, a crash) keeps
         every episode stored since the last checkpoint but not the updates made on them, so the run
         resumes with fewer updates than its policy steps call for. Make them now, before acting on,
-        so that a run's train ratio does not depend on where it was interrupted. Returns how many."""
+        so that a run's train ratio does not depend on where it was interrupted."""
         trained = (self.resumed_from or {}).get("policy_steps_trained")
         if trained is None or not self.pretrained:          # not resumed, or a checkpoint from before the key
-            return 0
+            return
         t = self.cfg.train
         due = t.train_steps * (self.policy_steps // t.train_every - int(trained) // t.train_every)
         if due > 0:
             self._say(f"catching up {due} updates on the {self.policy_steps - int(trained)} policy steps "
                       f"stored after the checkpoint")
             self.train_updates(due)
-        self.resumed_from = dict(self.resumed_from, policy_steps_trained=self.policy_steps)
-        return max(due, 0)
 
     @property
     def pretrained(self) -> bool:

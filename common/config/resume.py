@@ -23,9 +23,8 @@ from typing import Any
 import yaml
 
 from .load import config_to_dict, load_config, read_yaml, save_config
+from ..runlock import LOCK             # a folder holding only the run lock is empty
 from .schema import Config, ConfigError
-
-LOCK = "run.lock"                      # common/runlock.py's: a folder holding only it is empty
 
 log = logging.getLogger(__name__)
 CONFIG, HISTORY = "config.yaml", "config-history.yaml"
