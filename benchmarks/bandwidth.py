@@ -4,7 +4,7 @@
     selfdreamer-bench bandwidth --task gym:InvertedPendulum-v5 --periods 1 2 3
 
 For each task (DMC, gym:ID or module.path:factory) and period P, a seeded random policy runs
-`steps` policy steps through the edge's real env (edge/envs.py make_env), EpisodeRecorder and
+`steps` policy steps through the edge's real env (edge/env_factory.py make_env), EpisodeRecorder and
 protocol.encode: one episode of steps + 1 steps with the reset on DMC, several on a gym task whose
 episodes terminate early (episodes are run until `steps` policy steps are done and the last one
 has ended). Every P of a task replays the same action sequence, so the rows compare codecs and
@@ -31,14 +31,14 @@ import zlib
 
 import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("MUJOCO_GL", "egl")      # before anything can import mujoco
 
-from selfdreamer.common.config import load_config                      # noqa: E402
-from selfdreamer.common.config.tasks import task_kind                  # noqa: E402
-from selfdreamer.edge.accounting import episode_bytes, step_bytes     # noqa: E402
-from selfdreamer.edge.envs import make_env                            # noqa: E402
-from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder      # noqa: E402
-from selfdreamer.protocol import EpisodeChunk, decode, encode          # noqa: E402
+from selfdreamer.benchmarks.rollout import random_episode
+from selfdreamer.common.config import load_config
+from selfdreamer.common.config.tasks import task_kind
+from selfdreamer.edge.accounting import episode_bytes, step_bytes
+from selfdreamer.edge.env_factory import make_env
+from selfdreamer.protocol import EpisodeChunk, decode, encode
 
 PAPER_TASKS = ("cartpole_swingup_sparse", "cheetah_run", "cup_catch", "finger_spin", "reacher_easy",
                "walker_run")
@@ -72,15 +72,8 @@ def record_episodes(cfg_env, seed: int, action_seed: list[int], steps: int, chun
     with make_env(cfg_env, seed) as env:
         t0 = time.perf_counter()
         while done < steps:
-            meta = EpisodeMeta(run_id="bench", edge_id="bench", task=env.task, period=env.period,
-                               phase=env.phase)
-            rec = EpisodeRecorder(meta, env.action_dim, env.image_shape)
-            step = env.reset()
-            rec.add(step, policy_version=-1)
-            while not step.is_last:
-                step = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
-                rec.add(step, policy_version=-1)
-                done += 1
+            rec = random_episode(env, rng, edge_id="bench")
+            done += rec.steps - 1                        # policy steps: the reset is none
             chunks += rec.chunks(chunk_steps)
             episodes += 1
         return chunks, env.renders, episodes, time.perf_counter() - t0

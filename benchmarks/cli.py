@@ -17,12 +17,14 @@ COMMANDS: dict[str, str] = {
     "learning-check": "selfdreamer.benchmarks.learning_check",  # single-process loop: eval return vs random
     "e2e": "selfdreamer.benchmarks.e2e",                   # distributed vs single-process throughput
     "ingest": "selfdreamer.benchmarks.ingest",             # cloud ingest capacity per --workers
+    "flood": "selfdreamer.benchmarks.flood",               # one edge floods: the honest edge's acks, the flooder's share
     "load": "selfdreamer.benchmarks.load",                 # 32 simulated edges, one cloud, optionally a router mesh
     "weights": "selfdreamer.benchmarks.weights",           # weights bytes per publish, publish-to-swap latency
     "weights-fidelity": "selfdreamer.benchmarks.weights_fidelity",  # trained policy after float16/int8 vs float32
     "weights-delta": "selfdreamer.benchmarks.weights_delta",   # full vs delta bytes per publish, lag under the budget
     "link-budget": "selfdreamer.benchmarks.link_budget",   # uplink/downlink bytes per env step vs raw
     "startup": "selfdreamer.benchmarks.startup",             # the launcher: time to a live stack, Ctrl-C to exit
+    "time-to-learn": "selfdreamer.benchmarks.time_to_learn",  # the main stack: minutes to the first eval return >= 100
     "reproduce": "selfdreamer.benchmarks.reproduce",         # the paper's Tables 1-4: runs, table.md, curves
     "replay-memory": "selfdreamer.benchmarks.replay_memory",  # replay RAM per 1M env steps, sampling vs learner
     "loss-scale": "selfdreamer.benchmarks.loss_scale",     # each loss term's gradient norm on encoder and RSSM at init

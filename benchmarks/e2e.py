@@ -20,17 +20,13 @@ import argparse
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
-import time
+
+from selfdreamer.benchmarks.children import Children, read_log, sets, wait_for_line
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-def sets(items):
-    return [a for item in items for a in ("--set", item)]
 
 
 def run_single(folder: str, preset: str, task: str, period: int, steps: int, overrides: list[str]) -> dict:
@@ -60,40 +56,26 @@ def run_distributed(folder: str, preset: str, task: str, period: int, steps: int
     port, run = free_port(), "e2e"
     logdir = os.path.join(folder, "cloud")
     common = ["--preset", preset, "--run-id", run, *sets(overrides + [f"env.task={task}"])]
-    cloud_log = open(os.path.join(folder, "cloud.log"), "w")
-    edge_log = open(os.path.join(folder, "edge.log"), "w")
-    cloud = subprocess.Popen([sys.executable, "-m", "selfdreamer.cloud.cli", "--workers", str(workers), "--listen",
-                              f"tcp/127.0.0.1:{port}", "--logdir", logdir, "--deadline", "3600", *common,
-                              "--set", f"train.steps={steps}", "--set", "train.eval_every=1000000000"],
-                             stdout=cloud_log, stderr=subprocess.STDOUT, start_new_session=True)
+    cloud_log, edge_log = os.path.join(folder, "cloud.log"), os.path.join(folder, "edge.log")
+    summary_path = os.path.join(folder, "edge.json")
+    kids = Children()
+    cloud = kids.start([sys.executable, "-m", "selfdreamer.cloud.cli", "--workers", str(workers), "--listen",
+                        f"tcp/127.0.0.1:{port}", "--logdir", logdir, "--deadline", "3600", *common,
+                        "--set", f"train.steps={steps}", "--set", "train.eval_every=1000000000"], cloud_log)
     edge = None
     try:
-        end = time.monotonic() + 180
-        while "cloud serving run" not in open(os.path.join(folder, "cloud.log")).read():
-            if time.monotonic() > end or cloud.poll() is not None:
-                raise RuntimeError(f"cloud did not start:\n{open(os.path.join(folder, 'cloud.log')).read()[-3000:]}")
-            time.sleep(0.2)
-        summary_path = os.path.join(folder, "edge.json")
-        edge = subprocess.Popen([sys.executable, "-m", "selfdreamer.edge.cli", "--server", f"tcp/127.0.0.1:{port}",
-                                 "--edge-id", "e2e-edge", "--mask-period", str(period), "--episodes", str(episodes),
-                                 "--outbox", os.path.join(folder, "outbox"), "--deadline", "3600",
-                                 "--summary", summary_path, *common], stdout=edge_log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-        if edge.wait(3600) != 0:
-            raise RuntimeError(f"edge failed:\n{open(os.path.join(folder, 'edge.log')).read()[-3000:]}")
-        if cloud.wait(3600) != 0:
-            raise RuntimeError(f"cloud failed:\n{open(os.path.join(folder, 'cloud.log')).read()[-3000:]}")
+        wait_for_line(cloud_log, "cloud serving run", 180, cloud)
+        edge = kids.start([sys.executable, "-m", "selfdreamer.edge.cli", "--server", f"tcp/127.0.0.1:{port}",
+                           "--edge-id", "e2e-edge", "--mask-period", str(period), "--episodes", str(episodes),
+                           "--outbox", os.path.join(folder, "outbox"), "--deadline", "3600",
+                           "--summary", summary_path, *common], edge_log)
+        if kids.wait(edge, 3600) != 0:
+            raise RuntimeError(f"edge failed:\n{read_log(edge_log)[-3000:]}")
+        if kids.wait(cloud, 3600) != 0:
+            raise RuntimeError(f"cloud failed:\n{read_log(cloud_log)[-3000:]}")
     finally:
-        for p in (edge, cloud):
-            if p is not None and p.poll() is None:
-                os.kill(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait()
-        cloud_log.close()
-        edge_log.close()
+        kids.stop(edge, 30)
+        kids.stop(cloud, 30)
     with open(summary_path) as fh:
         es = json.load(fh)
     recs = [r for r in read_metrics(os.path.join(logdir, "metrics.jsonl")) if r.get("kind") == "stats"]

@@ -36,6 +36,8 @@ import sys
 import tempfile
 import time
 
+from selfdreamer.benchmarks.children import Children, sets
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 ALGOS = ("selfdreamer", "dreamerpro", "dreamer", "tpc")
@@ -122,10 +124,9 @@ def print_environment(env: dict) -> None:
 
 
 # ---------------------------------------------------------------------------------------- processes
-def start(cmd: list[str], log_path: str) -> subprocess.Popen:
-    with open(log_path, "w") as log:     # the child keeps its own descriptor
-        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True)
+# Every process of the check leads its own process group; a stop is one SIGTERM (it stops its own
+# workers in order), then SIGKILL to the whole group (compile workers, batch workers: nothing stays).
+CHILDREN = Children()
 
 
 def _started(log_path: str) -> bool:
@@ -137,37 +138,13 @@ def _started(log_path: str) -> bool:
         return False
 
 
-def stop(proc: subprocess.Popen | None, grace_s: float, term: bool = True) -> int | None:
-    """SIGTERM to the process (it stops its own workers in order; term=False: it has had its
-    SIGTERM already), then SIGKILL to its whole process group after grace_s or once it has exited;
-    its exit status. One SIGTERM only: Python restores the default action when it finalises, so a
-    second one that lands while the process is exiting kills it (-15) after a clean stop."""
-    if proc is None:
-        return None
-    if proc.poll() is None and term:
-        try:
-            os.kill(proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-    if proc.poll() is None:
-        try:
-            proc.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            pass
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)      # compile workers, batch workers: nothing stays behind
-    except (ProcessLookupError, PermissionError):
-        pass
-    return proc.wait()
-
-
 def run_bounded(cmd: list[str], log_path: str, timeout_s: float) -> tuple[int | None, bool]:
     """(exit status, timed out) of cmd, killed with its group after timeout_s."""
-    proc = start(cmd, log_path)
+    proc = CHILDREN.start(cmd, log_path)
     try:
-        return proc.wait(max(1.0, timeout_s)), False
+        return CHILDREN.wait(proc, max(1.0, timeout_s)), False
     except subprocess.TimeoutExpired:
-        stop(proc, 5.0)
+        CHILDREN.stop(proc, 5.0)
         return None, True
 
 
@@ -273,37 +250,10 @@ def run_compile_cells(args, work: str, budget: Budget, checks: Checks) -> list[d
 
 
 # ---------------------------------------------------------------------------------------- 2: the stack
-PROBE = r"""
-import dataclasses, json, sys, time
-import numpy as np
-from selfdreamer.common.config import load_config
-from selfdreamer.edge.envs import make_env
-cfg = load_config(sys.argv[1], overrides=sys.argv[3:])
-out = {}
-for mode in ("faithful", "fast"):
-    env = make_env(dataclasses.replace(cfg.env, render=mode), seed=0)
-    env.reset()
-    rng = np.random.default_rng(0)
-    n = int(sys.argv[2])
-    t = time.perf_counter()
-    for _ in range(n):
-        step = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
-    ms = 1000 * (time.perf_counter() - t) / n
-    try:
-        from OpenGL import GL
-        with env.physics.contexts.gl.make_current() as ctx:
-            gl = ctx.call(GL.glGetString, GL.GL_RENDERER).decode()
-    except Exception as exc:
-        gl = f"unknown ({type(exc).__name__})"
-    out[mode] = {"ms_per_policy_step": ms, "renders": env.renders, "steps": n, "gl_renderer": gl}
-    env.close() if hasattr(env, "close") else None
-print("PROBE " + json.dumps(out))
-"""
-
-
 def render_probe(args, work: str, checks: Checks) -> dict | None:
     log_path = os.path.join(work, "render-probe.log")
-    rc, timed_out = run_bounded([sys.executable, "-c", PROBE, args.preset, str(args.probe_steps), *args.set],
+    rc, timed_out = run_bounded([sys.executable, "-m", "selfdreamer.benchmarks.render_probe", args.preset,
+                                 str(args.probe_steps), *args.set],
                                 log_path, 90.0)
     lines = [ln for ln in tail(log_path, 200).splitlines() if ln.startswith("PROBE ")]
     if rc != 0 or not lines:
@@ -318,10 +268,6 @@ def render_probe(args, work: str, checks: Checks) -> dict | None:
     return probe
 
 
-def sets(items) -> list[str]:
-    return [a for item in items for a in ("--set", item)]
-
-
 def run_stack(args, work: str, budget: Budget) -> dict:
     """The cloud and --edges edges for --e2e-s seconds (less if a slow start left less of the
     budget); the raw facts (records, summaries, exits)."""
@@ -331,10 +277,10 @@ def run_stack(args, work: str, budget: Budget) -> dict:
     common = ["--preset", args.preset, "--run-id", RUN_ID, *sets([f"env.render={args.render}", *args.set])]
     logdir = os.path.join(work, "cloud")
     cloud_log = os.path.join(work, "cloud.log")
-    cloud = start([sys.executable, "-m", "selfdreamer.cloud.cli", "--device", args.device, "--workers",
-                   str(args.workers), "--listen", endpoint, "--logdir", logdir, "--new-run",
-                   "--deadline", str(args.e2e_s + args.startup_s + 120), *common,
-                   "--set", "train.eval_every=1000000000", *sets(args.cloud_set)], cloud_log)
+    cloud = CHILDREN.start([sys.executable, "-m", "selfdreamer.cloud.cli", "--device", args.device, "--workers",
+                            str(args.workers), "--listen", endpoint, "--logdir", logdir, "--new-run",
+                            "--deadline", str(args.e2e_s + args.startup_s + 120), *common,
+                            "--set", "train.eval_every=1000000000", *sets(args.cloud_set)], cloud_log)
     edges: list[subprocess.Popen] = []
     facts = {"endpoint": endpoint, "logdir": logdir, "edges": args.edges, "render": args.render,
              "device": args.device, "workers": args.workers}
@@ -349,11 +295,12 @@ def run_stack(args, work: str, budget: Budget) -> dict:
             time.sleep(0.2)
         facts["cloud_start_s"] = time.monotonic() - t0
         for i in range(1, args.edges + 1):
-            edges.append(start([sys.executable, "-m", "selfdreamer.edge.cli", "--server", endpoint,
-                                "--edge-id", f"gpu-edge-{i}", "--seed", str(i),
-                                "--outbox", os.path.join(work, f"outbox-{i}"),
-                                "--summary", os.path.join(work, f"edge-{i}.json"),
-                                "--deadline", str(args.e2e_s + 120), *common], os.path.join(work, f"edge-{i}.log")))
+            edges.append(CHILDREN.start([sys.executable, "-m", "selfdreamer.edge.cli", "--server", endpoint,
+                                         "--edge-id", f"gpu-edge-{i}", "--seed", str(i),
+                                         "--outbox", os.path.join(work, f"outbox-{i}"),
+                                         "--summary", os.path.join(work, f"edge-{i}.json"),
+                                         "--deadline", str(args.e2e_s + 120), *common],
+                                        os.path.join(work, f"edge-{i}.log")))
         facts["t_start"] = time.time()
         run_s = min(args.e2e_s, budget.left() - STOP_S - 15 - SUMMARY_S)
         if run_s < args.e2e_s:
@@ -378,14 +325,9 @@ def run_stack(args, work: str, budget: Budget) -> dict:
             time.sleep(0.5)
         facts["t_stop"] = time.time()
     finally:
-        for e in edges:                              # all at once: their summaries, then their exits
-            if e.poll() is None:
-                e.send_signal(signal.SIGTERM)
-        t_term = time.monotonic()
-        facts["edge_exits"] = [stop(e, max(1.0, STOP_S / 3 - (time.monotonic() - t_term)), term=False)
-                               for e in edges]
+        facts["edge_exits"] = CHILDREN.stop_all(edges, STOP_S / 3)     # all at once: summaries, then exits
         facts["edge_started"] = [_started(os.path.join(work, f"edge-{i}.log")) for i in range(1, len(edges) + 1)]
-        facts["cloud_exit"] = stop(cloud, STOP_S)
+        facts["cloud_exit"] = CHILDREN.stop(cloud, STOP_S)
     facts["records"] = stats_records(logdir)
     facts["edge_summaries"] = []
     for i in range(1, len(edges) + 1):
@@ -632,7 +574,7 @@ def main(argv=None) -> int:
     cells: list[dict] = []
     stack = None
     for p in (p for p in PRECISIONS if p not in args.precisions and not args.skip_learner):
-        why = ("not in --precisions: bf16 autocast is CUDA-only in the Learner (cloud/agent.py), so on "
+        why = ("not in --precisions: bf16 autocast is CUDA-only in the Learner (cloud/learn/learner.py), so on "
                f"{args.device} a bf16 cell would time float32 again" if not args.device.startswith("cuda")
                else "not in --precisions")
         for algo in args.algos:
@@ -657,6 +599,7 @@ def main(argv=None) -> int:
         print_tables(args, env, cells, ratio, repeat)
         print_stack(stack)
     finally:
+        CHILDREN.close()                         # an exception on the way: nothing stays behind
         report["checks"] = checks.rows
         report["wall_s"] = budget.used()
         if args.out:

@@ -23,8 +23,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -32,6 +30,7 @@ import time
 
 import numpy as np
 
+from selfdreamer.benchmarks.children import Children, read_log, wait_for_line
 from selfdreamer.benchmarks.table import print_table, write_json
 
 
@@ -117,33 +116,31 @@ def run_case(workers: int, flooders: int, chunks: int, in_flight: int, steps: in
     from selfdreamer.deploy.relay import free_port
     folder = tempfile.mkdtemp(prefix="sd-ingest-")
     port, run = free_port(), f"ib{workers}"
-    env = dict(os.environ, MUJOCO_GL="egl")
-    cloud_log = open(os.path.join(folder, "cloud.log"), "w")
-    cloud = subprocess.Popen([sys.executable, "-m", "selfdreamer.cloud.cli", "--workers", str(workers), "--listen",
-                              f"tcp/127.0.0.1:{port}", "--preset", preset, "--run-id", run, "--logdir",
-                              os.path.join(folder, "cloud"), "--deadline", "600", "--set", "train.steps=1000000000", "--set", "cloud.stats_every_s=0.5",
-                              "--set", "train.threads=1",
-                              *(["--set", "train.prefill=0", "--set", "cloud.train_ratio=1.0"] if train
-                                else ["--set", "train.prefill=1000000000"])],
-                             stdout=cloud_log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    cloud_log = os.path.join(folder, "cloud.log")
+    kids = Children(env=dict(os.environ, MUJOCO_GL="egl"))
+    cloud = kids.start([sys.executable, "-m", "selfdreamer.cloud.cli", "--workers", str(workers), "--listen",
+                        f"tcp/127.0.0.1:{port}", "--preset", preset, "--run-id", run, "--logdir",
+                        os.path.join(folder, "cloud"), "--deadline", "600", "--set", "train.steps=1000000000",
+                        "--set", "cloud.stats_every_s=0.5", "--set", "train.threads=1",
+                        *(["--set", "train.prefill=0", "--set", "cloud.train_ratio=1.0"] if train
+                          else ["--set", "train.prefill=1000000000"])], cloud_log)
     procs, outs = [], []
     go = os.path.join(folder, "go")
     try:
-        end = time.monotonic() + 120
-        while "cloud serving run" not in open(os.path.join(folder, "cloud.log")).read():
-            if time.monotonic() > end or cloud.poll() is not None:
-                raise RuntimeError(f"cloud did not start:\n{open(os.path.join(folder, 'cloud.log')).read()[-2000:]}")
-            time.sleep(0.2)
+        wait_for_line(cloud_log, "cloud serving run", 120, cloud)
         for i in range(flooders):
             out = os.path.join(folder, f"f{i}.json")
             outs.append(out)
-            procs.append(subprocess.Popen([sys.executable, "-m", "selfdreamer.benchmarks.ingest", "--flood",
-                                           "--connect", f"tcp/127.0.0.1:{port}", "--run", run, "--edge-id", f"f{i}",
-                                           "--chunks", str(chunks), "--in-flight", str(in_flight), "--steps",
-                                           str(steps), "--out", out, "--go", go, "--warmup", "4" if train else "0"]))
+            procs.append(kids.start([sys.executable, "-m", "selfdreamer.benchmarks.ingest", "--flood",
+                                     "--connect", f"tcp/127.0.0.1:{port}", "--run", run, "--edge-id", f"f{i}",
+                                     "--chunks", str(chunks), "--in-flight", str(in_flight), "--steps",
+                                     str(steps), "--out", out, "--go", go, "--warmup", "4" if train else "0"],
+                                    os.path.join(folder, f"f{i}.log")))
         while not all(os.path.exists(o + ".ready") for o in outs):
-            if any(p.poll() is not None for p in procs):
-                raise RuntimeError("a flooder died while preparing")
+            dead = [i for i, p in enumerate(procs) if p.poll() is not None]
+            if dead:
+                log = read_log(os.path.join(folder, f"f{dead[0]}.log"))[-2000:]
+                raise RuntimeError(f"flooder f{dead[0]} died while preparing:\n{log}")
             time.sleep(0.1)
         time.sleep(5.0 if train else 1.0)                 # sessions connect; a training learner gets going
         open(go, "w").close()
@@ -151,18 +148,9 @@ def run_case(workers: int, flooders: int, chunks: int, in_flight: int, steps: in
             p.wait(600)
         res = [json.load(open(o)) for o in outs]
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        if cloud.poll() is None:
-            os.kill(cloud.pid, signal.SIGTERM)
-            try:
-                cloud.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(cloud.pid, signal.SIGKILL)
-                cloud.wait()
-        cloud_log.close()
+        for p in procs:                                   # done, or killed: the flood is over
+            kids.stop(p, 0.0, send=False)
+        kids.stop(cloud, 30)
     stored = sum(r["stored"] for r in res)
     nbytes = sum(r["bytes"] for r in res)
     wall = max(r["last"] for r in res) - min(r["first"] for r in res)

@@ -1,7 +1,8 @@
 """Learner step time per algorithm, with a breakdown by section, and SelfDreamer's overhead.
 
-    python -m selfdreamer.benchmarks.learner_step --preset small \\
-        --algos selfdreamer dreamerpro dreamer tpc [--device cpu] [--steps 5] [--json FILE]
+    selfdreamer-bench learner --preset small --algos selfdreamer dreamerpro dreamer tpc
+        [--device cpu|cuda] [--compile off scan step] [--cuda-graphs [off on]] [--precision 32 bf16]
+        [--steps 5] [--warmup 2] [--threads N] [--json FILE]
 
 Times Learner.update on synthetic batches (random frames, actions, rewards; one episode start per
 sequence) after warm-up updates. Algorithms are timed round-robin, one update each per round, so
@@ -12,16 +13,27 @@ sections because autograd runs them at once. `act_isolated` times ACT's forward 
 the same shapes: an upper bound on what ACT adds outside the shared RSSM backward. On a busy
 shared CPU, `--clock cpu --threads 1` measures the work done rather than the contention.
 
-Cells: `--precision 32 bf16` and `--compile off on` time every (precision, compile) pair, each
-with fresh learners (train.precision, train.compile; bf16 autocast is CUDA-only in the Learner,
-so a bf16 cell on CPU runs float32 and says `autocast off`). A cell is `ok` when every update ran
-and every loss of the last update is finite; an update whose losses or gradient norms are not
-finite (Learner.update raises FloatingPointError) or that raises anything else makes it `FAIL`
-with the reason, and the exit status 1. `first_update_s` is the first warm-up update (with
-torch.compile: its compilation). `--no-sections` times whole updates only (no synchronising
+Cells: every (algorithm, train.compile, train.cuda_graphs, train.precision) of `--algos`,
+`--compile off scan step` (`on` = scan), `--cuda-graphs [off on]` (the bare flag: on; CUDA only)
+and `--precision 32 bf16`, each with fresh learners (bf16 autocast is CUDA-only in the Learner, so
+a bf16 cell on CPU runs float32 and says `autocast off`). Per cell (benchmarks/learner_cost.py):
+  first s      the first warm-up update (with torch.compile: its compilation)
+  step ms      median update after warm-up
+  GFLOP        per update (convolutions, matmuls and their backward, counted eagerly)
+  GFLOP/s, MFU achieved, and its share of the best square matmul measured in this process on the
+               same threads (in the cell's dtype), before and after the cell's group
+  ops          ops launched in one update (torch.profiler): top-level aten ops + compiled kernels
+  breaks, graphs  dynamo's graph breaks and graphs compiled during the cell's warm-up
+  GPU kernels, peak MiB   CUDA only
+A cell is `ok` when every update ran and every loss of the last update is finite; an update whose
+losses or gradient norms are not finite (Learner.update raises FloatingPointError) or that raises
+anything else makes it `FAIL` with the reason, and the exit status 1. `--no-costs` skips the
+GFLOP, ops and peak measurements. `--no-sections` times whole updates only (no synchronising
 section timers, so a CUDA step keeps its CPU/GPU overlap). `--inject-nan ALGO` gives that
 algorithm's batch NaN rewards, to see the FAIL path. `--json` is rewritten after every cell group,
-so a run stopped part-way leaves the cells it finished.
+so a run stopped part-way leaves the cells it finished. Timed updates hand the next batch to the
+learner (update(batch, next_batch=...)), so on CUDA its transfer overlaps the update, as a
+training loop that knows its next batch does.
 """
 from __future__ import annotations
 
@@ -33,13 +45,17 @@ import statistics
 import sys
 import time
 from collections import defaultdict
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from selfdreamer.cloud.agent import Learner
-from selfdreamer.cloud.losses.act import act_losses
+from selfdreamer.cloud.learn import Learner
+from selfdreamer.cloud.learn.batch import synthetic_batch
+from selfdreamer.cloud.learn.losses.act import act_losses
 from selfdreamer.common.config import load_config
+
+from . import learner_cost as cost
 
 GROUPS = {                                  # table column -> learner sections
     "encoder": ("preprocess", "encoder"),
@@ -48,6 +64,7 @@ GROUPS = {                                  # table column -> learner sections
     "proto": ("proto",),
     "act": ("act",),
     "wm_backward": ("wm_backward",),
+    "wm_step": ("wm_step",),             # compile step / CUDA graphs: the model step's forward + backward
     "optimiser": ("wm_optimizer", "ac_optimizer"),
     "behaviour": ("behavior",),
 }
@@ -83,18 +100,6 @@ def make_cfg(preset: str, algo: str, extra: list[str]):
     return load_config(preset, overrides=over + extra)
 
 
-def synthetic_batch(cfg, action_dim: int, seed: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    B, T, S = cfg.train.batch, cfg.train.length, cfg.env.image_size
-    first = np.zeros((B, T), bool)
-    first[:, 0] = True
-    action = rng.uniform(-1, 1, (B, T, action_dim)).astype(np.float32)
-    action[first] = 0.0
-    return {"image": rng.integers(0, 256, (B, T, S, S, 3), dtype=np.uint8), "action": action,
-            "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
-            "discount": np.ones((B, T), np.float32), "is_first": first}
-
-
 def act_isolated_ms(cfg, action_dim: int, device: torch.device, reps: int = 5) -> float:
     """ACT forward + backward alone, at the shapes of one selfdreamer update (both views)."""
     N = 2 * cfg.train.batch * (cfg.train.length - 1)
@@ -120,9 +125,27 @@ def act_isolated_ms(cfg, action_dim: int, device: torch.device, reps: int = 5) -
     return 1000 * statistics.median(times)
 
 
-def variants(args) -> list[tuple[str, bool]]:
-    """(precision, compile) pairs, in the order given: precision varies fastest."""
-    return [(p, c == "on") for c in args.compile for p in args.precision]
+COMPILE_ALIASES = {"on": "scan", "true": "scan", "false": "off"}
+
+
+class Variant(NamedTuple):
+    precision: str
+    compile: str                   # train.compile: off, scan, step
+    cuda_graphs: bool
+
+    def overrides(self) -> list[str]:
+        return [f"train.precision={self.precision}", f"train.compile={self.compile}",
+                f"train.cuda_graphs={'true' if self.cuda_graphs else 'false'}"]
+
+    def __str__(self) -> str:
+        return f"{self.precision}, compile {self.compile}{', CUDA graphs' if self.cuda_graphs else ''}"
+
+
+def variants(args) -> list[Variant]:
+    """Every (precision, compile, cuda_graphs) cell group, in the order given: precision varies fastest."""
+    modes = [COMPILE_ALIASES.get(c, c) for c in args.compile]
+    graphs = [g == "on" for g in (args.cuda_graphs or ["on"])]
+    return [Variant(p, c, g) for g in graphs for c in dict.fromkeys(modes) for p in args.precision]
 
 
 def _finite_losses(metrics: dict[str, float]) -> list[str]:
@@ -136,28 +159,34 @@ def _failure(exc: BaseException) -> str:
     return first if isinstance(exc, FloatingPointError) else f"{type(exc).__name__}: {first}"   # "non-finite ..."
 
 
-def run_cells(args, device: torch.device, precision: str, compiled: bool) -> tuple[list[dict], dict]:
-    """One (precision, compile) group: every algorithm's cell, and the per-round steps (ms) of the
-    algorithms that finished (for the overhead)."""
+def _new_cell(algo: str, v: Variant) -> dict:
+    return {"algo": algo, "precision": v.precision, "compile": v.compile != "off", "compile_mode": v.compile,
+            "cuda_graphs": v.cuda_graphs, "status": "ok", "error": None, "updates": 0, "first_update_s": None,
+            "step_ms": None, "step_ms_all": [], "sections_ms": {}, "peak_mem_mib": None, "losses": {},
+            "gflop": None, "gflops": None, "peak_gflops": None, "mfu": None, "ops": None,
+            "compiled_kernels": None, "gpu_kernels": None, "graph_breaks": None, "graphs": None}
+
+
+def run_cells(args, device: torch.device, v: Variant) -> tuple[list[dict], dict]:
+    """One (precision, compile, cuda_graphs) group: every algorithm's cell, and the per-round steps
+    (ms) of the algorithms that finished (for the overhead)."""
     sync = device.type == "cuda"
-    extra = [f"train.precision={precision}", f"train.compile={'true' if compiled else 'false'}"]
     learners, batches, cells, cfgs, clock = {}, {}, {}, {}, SectionTimer(sync, args.clock)
     timers = {}
     for algo in args.algos:
-        cell = cells[algo] = {"algo": algo, "precision": precision, "compile": compiled, "status": "ok",
-                              "error": None, "updates": 0, "first_update_s": None, "step_ms": None,
-                              "step_ms_all": [], "sections_ms": {}, "peak_mem_mib": None, "losses": {}}
+        cell = cells[algo] = _new_cell(algo, v)
         try:
-            cfg = make_cfg(args.preset, algo, args.set + extra)
+            cfg = make_cfg(args.preset, algo, [f"train.device={device}"] + args.set + v.overrides())
             learners[algo] = Learner.of(cfg, args.action_dim, device, seed=0)
             cfgs[algo] = cfg
         except Exception as exc:                   # e.g. a config the Learner refuses
             cell.update(status="FAIL", error=_failure(exc))
             continue
         cell["autocast"] = "bf16" if learners[algo].amp_enabled else "off"
-        batches[algo] = synthetic_batch(cfg, args.action_dim, seed=0)
+        batches[algo] = [synthetic_batch(cfg, args.action_dim, seed=i) for i in range(2)]
         if algo in args.inject_nan:
-            batches[algo]["reward"][:] = np.nan
+            for b in batches[algo]:
+                b["reward"][:] = np.nan
         if args.sections:
             timers[algo] = learners[algo].timer = SectionTimer(sync, args.clock)
 
@@ -166,9 +195,10 @@ def run_cells(args, device: torch.device, precision: str, compiled: bool) -> tup
         cell = cells[algo]
         if sync:
             torch.cuda.reset_peak_memory_stats(device)
+        n = cell["updates"]
         start = clock._now()
-        try:
-            metrics = learners[algo].update(batches[algo])
+        try:        # the next batch travels while this update runs (CUDA), as in a training loop
+            metrics = learners[algo].update(batches[algo][n % 2], next_batch=batches[algo][(n + 1) % 2])
         except Exception as exc:                   # FloatingPointError: non-finite loss or grad norm
             cell.update(status="FAIL", error=_failure(exc) + f" (update {cell['updates'] + 1})")
             del learners[algo]
@@ -183,9 +213,13 @@ def run_cells(args, device: torch.device, precision: str, compiled: bool) -> tup
             cell["first_update_s"] = ms / 1000
         return ms
 
-    for _ in range(args.warmup):
-        for algo in [a for a in args.algos if a in learners]:
-            update(algo)
+    for algo in list(learners):                    # one algorithm at a time: its own dynamo counts
+        cost.clear_dynamo_counts()
+        for _ in range(args.warmup):
+            if algo in learners:
+                update(algo)
+        cells[algo].update(cost.dynamo_counts())
+    peaks = [cost.matmul_peak(device, _dtype(cells, device))] if args.costs else []
     steps = {a: [] for a in learners}
     sections = {a: defaultdict(list) for a in learners}
     for r in range(args.steps):
@@ -201,9 +235,11 @@ def run_cells(args, device: torch.device, precision: str, compiled: bool) -> tup
                 sections[algo][col].append(1000 * sum(timers[algo].times.get(n, 0.0) for n in names)
                                            if algo in timers else 0.0)
         if args.verbose:
-            print(f"round {r + 1}/{args.steps} ({precision}, compile {'on' if compiled else 'off'}): "
+            print(f"round {r + 1}/{args.steps} ({v}): "
                   + ", ".join(f"{a} {steps[a][-1]:.0f} ms" for a in learners if steps.get(a)),
                   file=sys.stderr, flush=True)
+    if args.costs:
+        peaks.append(cost.matmul_peak(device, _dtype(cells, device)))
     for algo, cell in cells.items():
         if cell["status"] != "ok":
             continue
@@ -216,14 +252,39 @@ def run_cells(args, device: torch.device, precision: str, compiled: bool) -> tup
         else:
             cell.update(step_ms=statistics.median(steps[algo]), step_ms_all=steps[algo],
                         sections_ms={c: statistics.median(v) for c, v in sections[algo].items()})
+            if args.costs:
+                _costs(args, cell, learners[algo], cfgs[algo], batches[algo][0], max(peaks))
     extras = {"learners": learners, "cfgs": cfgs, "steps": {a: s for a, s in steps.items() if a in learners and s}}
     return [cells[a] for a in args.algos], extras
+
+
+def _dtype(cells: dict, device: torch.device) -> torch.dtype:
+    """The matmul dtype a group's cells compute in: bf16 where autocast is on."""
+    return torch.bfloat16 if any(c.get("autocast") == "bf16" for c in cells.values()) else torch.float32
+
+
+_FLOPS: dict[tuple, int] = {}                       # (preset, algo, overrides) -> FLOPs of one update
+
+
+def _costs(args, cell: dict, learner, cfg, batch: dict, peak: float) -> None:
+    """FLOPs (counted once per algorithm on an eager learner), ops of one update, GFLOP/s, MFU."""
+    key = (args.preset, cell["algo"], tuple(args.set))
+    if key not in _FLOPS:
+        eager = make_cfg(args.preset, cell["algo"], args.set + ["train.compile=off", "train.cuda_graphs=false"])
+        _FLOPS[key] = cost.update_flops(Learner.of(eager, args.action_dim, learner.device, seed=0), batch)
+    learner.timer = None
+    cell.update(cost.update_ops(learner, batch))
+    gflop = _FLOPS[key] / 1e9
+    gflops = gflop / (cell["step_ms"] / 1000)
+    cell.update(gflop=gflop, gflops=gflops, peak_gflops=peak, mfu=gflops / peak)
 
 
 def run(args) -> dict:
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.costs:          # inductor's CPU kernels as profiler events, so that they can be counted
+        torch._inductor.config.cpp.enable_kernel_profile = True
     result = {
         "preset": args.preset, "device": str(device), "torch": torch.__version__, "clock": args.clock,
         "threads": torch.get_num_threads(), "action_dim": args.action_dim, "warmup": args.warmup,
@@ -231,8 +292,8 @@ def run(args) -> dict:
     }
     if device.type == "cuda":
         result["device_name"] = torch.cuda.get_device_name(device)
-    for n, (precision, compiled) in enumerate(variants(args)):
-        cells, extras = run_cells(args, device, precision, compiled)
+    for n, v in enumerate(variants(args)):
+        cells, extras = run_cells(args, device, v)
         result["cells"] += cells
         learners, steps, cfgs = extras["learners"], extras["steps"], extras["cfgs"]
         if n == 0:
@@ -296,18 +357,26 @@ def print_table(result: dict) -> None:
     print_cells(result["cells"])
 
 
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def print_cells(cells: list[dict]) -> None:
-    """One row per (algorithm, precision, compile) cell: status, first update, median step, memory."""
-    print(f"| {'algo':<12} | {'precision':<9} | {'compile':<7} | {'autocast':<8} | {'status':<6} | "
-          f"{'first s':>8} | {'step ms':>9} | {'peak MiB':>8} | finite losses / error")
-    print("|---|---|---|---|---|---|---|---|---|")
+    """One row per (algorithm, compile, CUDA graphs, precision) cell: status, times, costs, memory."""
+    head = ["algo", "precision", "compile", "graphs", "autocast", "status", "first s", "step ms", "GFLOP",
+            "GFLOP/s", "MFU", "ops", "breaks", "GPU kernels", "peak MiB", "finite losses / error"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
     for c in cells:
-        step = "-" if c["step_ms"] is None else f"{c['step_ms']:.1f}"
-        first = "-" if c["first_update_s"] is None else f"{c['first_update_s']:.2f}"
-        mem = "-" if c["peak_mem_mib"] is None else f"{c['peak_mem_mib']:.0f}"
         note = c["error"] if c["status"] != "ok" else f"{len(c['losses'])} after {c['updates']} updates"
-        print(f"| {c['algo']:<12} | {c['precision']:<9} | {'on' if c['compile'] else 'off':<7} | "
-              f"{c.get('autocast', '-'):<8} | {c['status']:<6} | {first:>8} | {step:>9} | {mem:>8} | {note}")
+        mfu = None if c.get("mfu") is None else 100 * c["mfu"]
+        row = [c["algo"], c["precision"], c.get("compile_mode", "on" if c["compile"] else "off"),
+               "on" if c.get("cuda_graphs") else "off", c.get("autocast", "-"), c["status"],
+               _fmt(c["first_update_s"], ".2f"), _fmt(c["step_ms"], ".1f"), _fmt(c.get("gflop"), ".1f"),
+               _fmt(c.get("gflops"), ".1f"), _fmt(mfu, ".0f") + ("%" if mfu is not None else ""),
+               _fmt(c.get("ops"), "d"), _fmt(c.get("graph_breaks"), "d"), _fmt(c.get("gpu_kernels"), "d"),
+               _fmt(c["peak_mem_mib"], ".0f"), note]
+        print("| " + " | ".join(str(x) for x in row) + " |")
 
 
 def parse(argv):
@@ -319,14 +388,19 @@ def parse(argv):
     p.add_argument("--warmup", type=int, default=2, help="untimed updates per algorithm first")
     p.add_argument("--precision", nargs="+", choices=("32", "bf16"), default=["32"],
                    help="train.precision of the cells (bf16: autocast on CUDA)")
-    p.add_argument("--compile", nargs="+", choices=("off", "on"), default=["off"],
-                   help="train.compile of the cells (torch.compile of the RSSM scan and imagination)")
+    p.add_argument("--compile", nargs="+", choices=("off", "scan", "step", "on"), default=["off"],
+                   help="train.compile of the cells (scan: the RSSM and imagination loops; step: each "
+                        "gradient computation whole; on = scan)")
+    p.add_argument("--cuda-graphs", nargs="*", choices=("off", "on"), default=["off"],
+                   help="train.cuda_graphs of the cells (CUDA; the bare flag: on)")
     p.add_argument("--action-dim", type=int, default=6)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="cpu: process CPU time, robust to other load on a shared machine (use --threads 1)")
     p.add_argument("--no-sections", dest="sections", action="store_false",
                    help="time whole updates only (no section timers, which synchronise CUDA)")
+    p.add_argument("--no-costs", dest="costs", action="store_false",
+                   help="skip the FLOPs, ops and matmul-peak measurements")
     p.add_argument("--no-overhead", dest="overhead", action="store_false",
                    help="skip SelfDreamer's overhead over DreamerPro")
     p.add_argument("--inject-nan", nargs="*", default=[], metavar="ALGO",

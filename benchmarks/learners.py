@@ -36,23 +36,9 @@ import os
 import sys
 import time
 
-import numpy as np
-
 from selfdreamer.benchmarks.table import print_table, write_json
 
 ACTION_DIM = 6                      # cheetah_run's
-
-
-def synthetic_batch(cfg, seed: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    B, T, S = cfg.train.batch, cfg.train.length, cfg.env.image_size
-    first = np.zeros((B, T), bool)
-    first[:, 0] = True
-    action = rng.uniform(-1, 1, (B, T, ACTION_DIM)).astype(np.float32)
-    action[first] = 0.0
-    return {"image": rng.integers(0, 256, (B, T, S, S, 3), dtype=np.uint8), "action": action,
-            "reward": rng.normal(size=(B, T)).astype(np.float32), "discount": np.ones((B, T), np.float32),
-            "is_first": first}
 
 
 def make_cfg(preset: str, algo: str, extra: list[str]):
@@ -64,14 +50,15 @@ def make_cfg(preset: str, algo: str, extra: list[str]):
 def _rank(group, preset: str, algo: str, extra: list[str], seconds: float, warmup: int, threads: int) -> dict:
     """One rank of the benchmark (run in a spawned process by ranks.run_local)."""
     import torch
-    from selfdreamer.cloud.agent import Learner
+    from selfdreamer.cloud.learn import Learner
+    from selfdreamer.cloud.learn.batch import synthetic_batch
     from selfdreamer.cloud.ranks import STOP, UPDATE, rank_seed
     torch.set_num_threads(threads)
     cfg = make_cfg(preset, algo, extra)
     learner = Learner.of(cfg, ACTION_DIM, "cpu", group=group,
                          seed=cfg.train.seed if group.main else rank_seed(cfg.train.seed, group.rank, 0))
     learner.load_state_dict(group.broadcast_state(learner.state_dict() if group.main else None), rng=False)
-    batches = [synthetic_batch(cfg, 1000 * group.rank + i) for i in range(3)]
+    batches = [synthetic_batch(cfg, ACTION_DIM, 1000 * group.rank + i) for i in range(3)]
 
     def run(limit_s: float, limit_n: int) -> tuple[int, float, float, float, int]:
         n, t0 = 0, time.perf_counter()

@@ -26,18 +26,17 @@ import os
 
 import numpy as np
 
+os.environ.setdefault("MUJOCO_GL", "egl")      # before anything can import mujoco
+
+from selfdreamer.benchmarks.rollout import random_episode
 from selfdreamer.benchmarks.table import print_table, write_json
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from selfdreamer.common.config import load_config                        # noqa: E402
-from selfdreamer.common.config.net import train_ratio                    # noqa: E402
-from selfdreamer.common.policy import Policy                             # noqa: E402
-from selfdreamer.common.weights import export_policy, fingerprint        # noqa: E402
-from selfdreamer.edge.accounting import episode_bytes                    # noqa: E402
-from selfdreamer.edge.env import MaskedEnv                               # noqa: E402
-from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder        # noqa: E402
-from selfdreamer.protocol import PolicyWeights, encode                   # noqa: E402
+from selfdreamer.common.config import load_config
+from selfdreamer.common.config.net import train_ratio
+from selfdreamer.common.policy import Policy
+from selfdreamer.common.weights import export_policy, fingerprint
+from selfdreamer.edge.accounting import episode_bytes
+from selfdreamer.edge.dmc_env import MaskedEnv
+from selfdreamer.protocol import PolicyWeights, encode
 
 
 def uplink(task: str, period: int, episodes: int, seed: int, chunk_steps: int) -> dict:
@@ -46,14 +45,8 @@ def uplink(task: str, period: int, episodes: int, seed: int, chunk_steps: int) -
     raw = wire = env_steps = 0
     with MaskedEnv(cfg.env, seed=seed) as env:
         for _ in range(episodes):
-            rec = EpisodeRecorder(EpisodeMeta("bench", "edge", env.task, period), env.action_dim, env.image_shape)
-            step = env.reset()
-            rec.add(step, -1)
             start = env.env_steps
-            while not step.is_last:
-                step = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
-                rec.add(step, -1)
-            chunks = rec.chunks(chunk_steps)
+            chunks = random_episode(env, rng).chunks(chunk_steps)
             b = episode_bytes(chunks, [encode(c) for c in chunks])
             raw, wire, env_steps = raw + b.raw, wire + b.wire, env_steps + env.env_steps - start
         action_dim = env.action_dim

@@ -31,8 +31,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,6 +38,7 @@ import time
 
 import numpy as np
 
+from selfdreamer.benchmarks.children import Children, read_log, wait_for_line
 from selfdreamer.benchmarks.table import print_table, write_json
 
 STEPS, PERIOD, ACTIONS = 501, 2, 6
@@ -182,14 +181,6 @@ def produce(spec_path: str) -> int:
 # ---------------------------------------------------------------------------------------------
 # one case: a cloud (and routers), the producers, then the numbers
 
-def _wait_log(path: str, text: str, timeout: float, proc) -> None:
-    end = time.monotonic() + timeout
-    while text not in open(path).read():
-        if time.monotonic() > end or proc.poll() is not None:
-            raise RuntimeError(f"{os.path.basename(path)}: no {text!r} within {timeout}s:\n{open(path).read()[-3000:]}")
-        time.sleep(0.2)
-
-
 def _stats(logdir: str) -> list[dict]:
     from selfdreamer.common.metrics import read_metrics
     path = os.path.join(logdir, "metrics.jsonl")
@@ -231,16 +222,15 @@ def run_case(args, mesh: bool, profiles: list[dict], noise: dict[str, int], task
     folder = tempfile.mkdtemp(prefix="sd-load-")
     logdir, run = os.path.join(folder, "cloud"), f"load{int(mesh)}"
     env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", "(rx: (worker_threads: 4))"))
-    procs, logs, roles = [], [], {"cloud": [], "routers": [], "producers": []}
+    kids, procs, logs = Children(env=env), [], []
+    roles = {"cloud": [], "routers": [], "producers": []}
 
     def start(name: str, argv: list[str]):
-        log = open(os.path.join(folder, f"{name}.log"), "w")
-        logs.append(log)
-        p = subprocess.Popen([sys.executable, "-m", *argv], stdout=log, stderr=subprocess.STDOUT, env=env,
-                             start_new_session=True)
+        logs.append(os.path.join(folder, f"{name}.log"))
+        p = kids.start([sys.executable, "-m", *argv], logs[-1])
         procs.append(p)
         roles["routers" if "router" in name else "producers" if "producer" in name else "cloud"].append(p.pid)
-        return p, log.name
+        return p, logs[-1]
 
     port_a, port_b = free_port(), free_port()
     cloud_net = ["--listen", f"tcp/127.0.0.1:{port_a}"]
@@ -250,8 +240,8 @@ def run_case(args, mesh: bool, profiles: list[dict], noise: dict[str, int], task
             ra, ra_log = start("router_a", ["selfdreamer.deploy.router", "--listen", f"tcp/127.0.0.1:{port_a}"])
             rb, rb_log = start("router_b", ["selfdreamer.deploy.router", "--listen", f"tcp/127.0.0.1:{port_b}",
                                             "--connect", f"tcp/127.0.0.1:{port_a}"])
-            _wait_log(ra_log, "routing on", 60, ra)
-            _wait_log(rb_log, "routing on", 60, rb)
+            wait_for_line(ra_log, "routing on", 60, ra)
+            wait_for_line(rb_log, "routing on", 60, rb)
             cloud_net = ["--connect", f"tcp/127.0.0.1:{port_a}"]
             endpoints = [f"tcp/127.0.0.1:{port_a}", f"tcp/127.0.0.1:{port_b}"]
         sets = ["train.steps=1000000000", "cloud.stats_every_s=1", "train.threads=1", "train.prefill=1000",
@@ -260,7 +250,7 @@ def run_case(args, mesh: bool, profiles: list[dict], noise: dict[str, int], task
         cloud, cloud_log = start("cloud", ["selfdreamer.cloud.cli", "--preset", args.preset, "--run-id", run,
                                            "--logdir", logdir, "--workers", str(args.workers), "--deadline", "900",
                                            *cloud_net, *[a for s in sets for a in ("--set", s)]])
-        _wait_log(cloud_log, "cloud serving run", 180, cloud)
+        wait_for_line(cloud_log, "cloud serving run", 180, cloud)
         rng = np.random.default_rng(1)
         edges = []
         for i in range(args.edges):
@@ -289,7 +279,7 @@ def run_case(args, mesh: bool, profiles: list[dict], noise: dict[str, int], task
         while not all(os.path.exists(o + ".ready") for o in outs):
             if time.monotonic() > end or any(p.poll() not in (None, 0) for p in procs):
                 raise RuntimeError("a producer did not get ready:\n" + "".join(
-                    open(log.name).read()[-2000:] for log in logs if "producer" in log.name))
+                    read_log(log)[-2000:] for log in logs if "producer" in log))
             time.sleep(0.2)
         end = time.monotonic() + 120                         # the learner built and trained once
         while not any(r["updates"] >= 1 for r in _stats(logdir)):
@@ -313,17 +303,7 @@ def run_case(args, mesh: bool, profiles: list[dict], noise: dict[str, int], task
         time.sleep(2.5)                                      # two more metrics lines
         recs = _stats(logdir)
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                os.kill(p.pid, signal.SIGTERM)
-        for p in reversed(procs):
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-        for log in logs:
-            log.close()
+        kids.stop_all(procs[::-1], 30)
     t1 = t0 + args.seconds
     logs_all = [x for r in res.values() for x in r["log"]]
     in_window = [x for x in logs_all if x["acked"] <= t1]

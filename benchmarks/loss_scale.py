@@ -23,8 +23,9 @@ import time
 import numpy as np
 import torch
 
-from selfdreamer.cloud.agent import Learner
-from selfdreamer.cloud.losses import act_losses, kl_balance, transition_pairs
+from selfdreamer.cloud.learn import Learner
+from selfdreamer.cloud.learn.batch import synthetic_batch
+from selfdreamer.cloud.learn.losses import act_losses, kl_balance, transition_pairs
 from selfdreamer.common.config import load_config
 
 from .table import print_table, write_json
@@ -35,14 +36,11 @@ DREAMERPRO = ("swav", "temp", "kl", "reward")
 def env_batch(cfg, rng: np.random.Generator, episodes: int) -> tuple[dict, int]:
     """B windows of T steps from `episodes` uniform-random-policy episodes (the reference's
     prefill policy): padded frames (Step.obs), actions, rewards, is_first, kept."""
-    from selfdreamer.edge.envs import make_env
-    eps = []
+    from selfdreamer.edge.env_factory import make_env
+
+    from .rollout import random_steps
     with make_env(cfg.env, seed=int(rng.integers(1 << 31))) as env:
-        for _ in range(episodes):
-            steps = [env.reset()]
-            while not steps[-1].is_last:
-                steps.append(env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32)))
-            eps.append(steps)
+        eps = [list(random_steps(env, rng)) for _ in range(episodes)]
         action_dim = env.action_dim
     B, T = cfg.train.batch, cfg.train.length
     windows = []
@@ -56,17 +54,6 @@ def env_batch(cfg, rng: np.random.Generator, episodes: int) -> tuple[dict, int]:
     return {"image": pick(lambda s: s.obs, np.uint8), "action": pick(lambda s: s.action, np.float32),
             "reward": pick(lambda s: s.reward, np.float32), "discount": pick(lambda s: s.discount, np.float32),
             "is_first": pick(lambda s: s.is_first, bool), "kept": pick(lambda s: s.kept, bool)}, action_dim
-
-
-def synthetic_batch(cfg, rng: np.random.Generator, action_dim: int = 6) -> dict:
-    B, T, S = cfg.train.batch, cfg.train.length, cfg.env.image_size
-    first = np.zeros((B, T), bool)
-    first[:, 0] = True
-    action = rng.uniform(-1, 1, (B, T, action_dim)).astype(np.float32)
-    action[first] = 0.0
-    return {"image": rng.integers(0, 256, (B, T, S, S, 3), dtype=np.uint8), "action": action,
-            "reward": rng.uniform(0, 1, (B, T)).astype(np.float32),
-            "discount": np.ones((B, T), np.float32), "is_first": first}
 
 
 def _norm(grads) -> float:
@@ -84,7 +71,7 @@ def run(args) -> dict:
         batch, action_dim = env_batch(cfg, rng, args.episodes)
     else:
         action_dim = 6
-        batch = synthetic_batch(cfg, rng, action_dim)
+        batch = synthetic_batch(cfg, action_dim, rng)
     data_s = time.perf_counter() - t0
     learner = Learner.of(cfg, action_dim, "cpu", seed=args.seed)
     groups = {"encoder": list(learner.policy.encoder.parameters()), "rssm": list(learner.policy.rssm.parameters())}

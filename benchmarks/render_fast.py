@@ -16,8 +16,8 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from selfdreamer.edge.render import FrameRenderer               # noqa: E402
-from selfdreamer.edge.tasks import default_camera, load_task, resolve_task  # noqa: E402
+from selfdreamer.edge.dmc_render import FrameRenderer
+from selfdreamer.edge.dmc_tasks import default_camera, load_task, resolve_task
 
 PAPER_TASKS = ("cartpole_swingup_sparse", "cheetah_run", "cup_catch", "finger_spin", "reacher_easy",
                "walker_run")

@@ -16,11 +16,11 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import time
 
+from selfdreamer.benchmarks.children import Children, wait_for_line
 from selfdreamer.benchmarks.table import print_table, write_json
 from selfdreamer.deploy.launch import DEFAULT_COMPOSE
 from selfdreamer.deploy.relay import free_port
@@ -31,28 +31,18 @@ def one_run(compose: str, preset: str, edges: int, timeout: float) -> dict:
     env = dict(os.environ, SD_ZENOH_PORT=str(free_port()), SD_DASHBOARD_PORT=str(free_port()), SD_PRESET=preset,
                SD_EDGES=str(edges), SD_RUN="startup", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     log_path = os.path.join(folder, "launch.log")
-    log = open(log_path, "w")
     t0 = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "selfdreamer.deploy.launch", compose, "--logdir",
-                             os.path.join(folder, "run"), "--no-report"], stdout=log, stderr=subprocess.STDOUT,
-                            env=env, start_new_session=True)
-    try:
-        while "stack ready in" not in open(log_path).read():
-            if proc.poll() is not None or time.monotonic() - t0 > timeout:
-                raise RuntimeError(f"the stack did not come up (rc {proc.poll()}):\n{open(log_path).read()[-3000:]}")
-            time.sleep(0.1)
+    with Children(env=env) as kids:                      # leaving: the launcher's group killed if still there
+        proc = kids.start([sys.executable, "-m", "selfdreamer.deploy.launch", compose, "--logdir",
+                           os.path.join(folder, "run"), "--no-report"], log_path)
+        wait_for_line(log_path, "stack ready in", timeout, proc)
         ready_s = time.monotonic() - t0
         t1 = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        code = proc.wait(120)
+        code = kids.wait(proc, 120)
         stop_s = time.monotonic() - t1
         with open(os.path.join(folder, "run", "launch-state.json")) as fh:
             state = json.load(fh)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        log.close()
     shutil.rmtree(folder, ignore_errors=True)
     return {"preset": preset, "edges": edges, "ready_s": ready_s, "stop_s": stop_s, "exit_code": code,
             "phase": state.get("phase"), "failure": state.get("failure"), "milestones": state.get("milestones", {})}
@@ -72,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{os.cpu_count()} CPUs; seconds from the launch command")
     head = ("run", "cloud healthy", "all started", "edges stepping", "dashboard data", "stack ready",
             "Ctrl-C to exit", "exit code")
-    ms = lambda r, k: f"{r['milestones'][k]:.1f}" if k in r["milestones"] else "-"     # noqa: E731
+    def ms(r, k):
+        return f"{r['milestones'][k]:.1f}" if k in r["milestones"] else "-"
     print_table(head, ([i + 1, ms(r, "cloud-1_healthy"), ms(r, "all_started"), ms(r, "edges_stepping"),
                         ms(r, "dashboard_data"), f"{r['ready_s']:.1f}", f"{r['stop_s']:.1f}", r["exit_code"]]
                        for i, r in enumerate(rows)))

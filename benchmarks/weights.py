@@ -66,7 +66,7 @@ def receiver(args) -> int:
         rx.stop()
     with open(args.out, "w") as fh:
         json.dump({"loads": loads, "swaps": swaps, "max_tick_s": max(ticks) if ticks else None,
-                   "counters": rx.snapshot()}, fh)
+                   "counters": rx.counters()}, fh)
     return 0
 
 

@@ -8,7 +8,7 @@ run's consecutive versions, the policy lag they allow under the budget, and the 
 
 1. Data: `--episodes` random-policy episodes of `--task` rendered through MaskedEnv at mask period
    `--period`, recorded, encoded and decoded as the wire carries them, into the cloud's Replay.
-2. Versions: the real Learner (cloud/agent.py Learner.of) of `--preset`'s architecture trains on
+2. Versions: the real Learner (cloud/learn Learner.of) of `--preset`'s architecture trains on
    that replay for `--updates` updates (`--batch` x `--length` sequences: the paper's 50 x 51 takes
    ~48 s per update on this CPU, learner_paper.json; Adam moves each weight by about the same lr
    per update at any batch, but a bigger batch moves more coherently, so the bytes here are a lower
@@ -39,6 +39,7 @@ import time
 
 import numpy as np
 
+from selfdreamer.benchmarks.rollout import random_episode
 from selfdreamer.benchmarks.table import print_table, write_json
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -65,25 +66,14 @@ class Wire:
 def collect(cfg, episodes: int, seed: int):
     """Random-policy episodes as the cloud's replay holds them (encoded and decoded on the way)."""
     from selfdreamer.cloud.replay import Replay
-    from selfdreamer.edge.env import MaskedEnv
-    from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder
+    from selfdreamer.edge.dmc_env import MaskedEnv
     from selfdreamer.protocol import decode, encode
 
     rng = np.random.default_rng(seed)
-    chunks, up_bytes = [], 0
+    chunks = []
     with MaskedEnv(cfg.env, seed=seed) as env:
         for _ in range(episodes):
-            rec = EpisodeRecorder(EpisodeMeta("bench", "edge", env.task, cfg.env.mask_period), env.action_dim,
-                                  env.image_shape)
-            step = env.reset()
-            rec.add(step, -1)
-            while not step.is_last:
-                step = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
-                rec.add(step, -1)
-            for chunk in rec.chunks(cfg.edge.chunk_steps):
-                data = encode(chunk)
-                up_bytes += len(data)
-                chunks.append(decode(data))
+            chunks += [decode(encode(c)) for c in random_episode(env, rng).chunks(cfg.edge.chunk_steps)]
         action_dim = env.action_dim
     return Replay(chunks, capacity=0, compressed=False), action_dim
 
@@ -157,11 +147,12 @@ def act(policy, obs: np.ndarray, seed: int = 7) -> np.ndarray:
 
 def run(args) -> dict:
     import torch
-    from selfdreamer.cloud.agent import Learner
+    from selfdreamer.cloud.learn import Learner
     from selfdreamer.cloud.publisher import WeightsPublisher
     from selfdreamer.common.config import load_config
     from selfdreamer.common.policy import Policy
-    from selfdreamer.common.weights import delta_error, export_policy, fingerprint, import_policy
+    from selfdreamer.common.weights import export_policy, fingerprint, import_policy
+    from selfdreamer.protocol.delta import delta_error
     from selfdreamer.edge.weights import WeightsReceiver
     from selfdreamer.protocol import decode, encode
 
@@ -194,7 +185,7 @@ def run(args) -> dict:
         t = time.perf_counter()
         ok = rx.offer(case["wire"].sent[-1])
         case["apply_s"].append(time.perf_counter() - t)
-        assert ok and rx._loaded_version == pub.version, (case["mode"], updates, rx.snapshot())
+        assert ok and rx._loaded_version == pub.version, (case["mode"], updates, rx.counters())
         if updates:
             assert pub.last_base == pub.version - 1, (case["mode"], updates, pub.last_base)
             case["sizes"].append(size)
@@ -258,7 +249,7 @@ def run(args) -> dict:
                      "max_error_over_tol": max((max(c["errors"]) for c in mine), default=None) if tol else None,
                      "actions_by_interval": actions,      # each edge's policy at the last update
                      "actions": max(actions.values(), key=lambda d: d["mean"]) if actions else None,
-                     "checksum_failures": sum(c["rx"].snapshot()["weights_delta_bad"] for c in mine)})
+                     "checksum_failures": sum(c["rx"].counters()["weights_delta_bad"] for c in mine)})
         slow = {str(c["interval"]): float(np.mean(c["sizes19"])) for c in mine if c["sizes19"]}
         if slow:
             rows.append({"mode": "quantized, zstd 19", "tol": tol, "bytes": slow, "actions": rows[-1]["actions"],

@@ -2,7 +2,7 @@
 
     source = BatchWorkers(n, store_root, batch, length, depth, seed, memory=ReplayMemory.of(cfg, n))
     batch = source.get(timeout)         # dict of numpy arrays (copied out), or None if none is ready
-    source.counters()                   # the replay's counters (Replay.counters keys)
+    source.counters()                   # the replay's counters (Replay.counters keys), sample_s, workers, restarts
     source.close()
 
 With `--workers N > 0` the learner's process neither decodes a chunk nor gathers a batch: each of
@@ -49,12 +49,13 @@ from selfdreamer.common.config.train import parse_replay_capacity
 
 from .replay import BATCH_KEYS, Replay, ReplayMemory
 from .store import ChunkStore
+from .workers import join_or_terminate
 
 log = logging.getLogger(__name__)
 
 COUNTER_KEYS = ("episodes", "chunks", "steps", "policy_steps", "frames", "bytes", "chunks_added",
                 "steps_added", "policy_steps_added", "eval_skipped", "duplicates", "dropped_episodes",
-                "dropped_chunks_late")
+                "dropped_chunks_late", "longest")
 _SYNCED = len(COUNTER_KEYS)          # extra cell: 1.0 once the worker has synced the store at least once
 _SAMPLE_S = _SYNCED + 1              # extra cell: seconds the worker spent building batches
 
@@ -197,7 +198,7 @@ class _Worker:
 class BatchWorkers:
     def __init__(self, workers: int, store_root: str, batch: int, length: int, depth: int, seed: int,
                  capacity: int | str | None = None, compressed: bool | None = None,
-                 memory: ReplayMemory | None = None):
+                 memory: ReplayMemory | None = None, edge_share=None):
         if workers < 1:
             raise ValueError(f"cloud.batch_workers: must be >= 1 for worker processes, got {workers}")
         self.store_root, self.batch, self.length = store_root, batch, length
@@ -206,6 +207,8 @@ class BatchWorkers:
             parse_replay_capacity(capacity)                 # a bad value fails here, not in every worker
         self.replay_args = ({"memory": memory} if memory is not None else
                             {"capacity": capacity, "compressed": compressed, "copies": workers})
+        if edge_share is not None:                          # replay.EdgeShare: a frozen dataclass, picklable
+            self.replay_args["edge_share"] = edge_share
         self.restarts = 0
         self._last = dict.fromkeys(COUNTER_KEYS, 0)
         self._ctx = mp.get_context("spawn")
@@ -296,8 +299,9 @@ class BatchWorkers:
         with self._lock:
             return all(w.counters[_SYNCED] == 1.0 for w in self._workers)
 
-    def counters(self) -> dict[str, int]:
-        """The replay counters of the worker that holds the least (zero until every one has synced)."""
+    def counters(self) -> dict[str, float]:
+        """Replay.counters of the worker that holds the least (zero until every one has synced),
+        the seconds all of them spent building batches (sample_s), the workers and their restarts."""
         rows = []
         with self._lock:
             for w in self._workers:
@@ -306,7 +310,8 @@ class BatchWorkers:
         if all(r[_SYNCED] == 1.0 for r in rows):          # a restarted worker keeps the last value
             least = min(rows, key=lambda r: r[COUNTER_KEYS.index("policy_steps_added")])
             self._last = {k: int(least[i]) for i, k in enumerate(COUNTER_KEYS)}
-        return dict(self._last)
+        return {**self._last, "sample_s": float(sum(r[_SAMPLE_S] for r in rows)),
+                "workers": float(len(rows)), "restarts": float(self.restarts)}
 
     @property
     def sample_s(self) -> float:
@@ -316,9 +321,6 @@ class BatchWorkers:
     def pids(self) -> list[int]:
         with self._lock:
             return [w.proc.pid for w in self._workers]
-
-    def stats(self) -> dict[str, float]:
-        return {"batch_workers": float(len(self._workers)), "batch_worker_restarts": float(self.restarts)}
 
     def close(self, timeout: float = 3.0) -> None:
         self._stop.set()
@@ -330,10 +332,7 @@ class BatchWorkers:
                 pass
         end = time.monotonic() + timeout
         for w in self._workers:
-            w.proc.join(max(0.0, end - time.monotonic()))
-            if w.proc.is_alive():
-                w.proc.terminate()
-                w.proc.join(1.0)
+            join_or_terminate(w.proc, end)
             w.free_q.cancel_join_thread()
             w.unmap()
             if w.conn is not None:

@@ -26,8 +26,8 @@ DIR/cloud/weights-signing.pem. Every endpoint must then be tls/ or quic/.
 
 --learners N (cloud.learners): N data-parallel learner ranks (ranks.py). This process is rank 0:
 it starts ranks 1..N-1 as this same program on 127.0.0.1 and alone opens the Zenoh session,
-ingests, publishes, checkpoints and writes metrics; the others only sample and train
-(follower.py). Under torchrun (RANK and WORLD_SIZE set) every process runs this program, the
+ingests, publishes and checkpoints; the others only sample, train and write their own stats rows
+to <logdir>/ranks/<rank>/metrics.jsonl (follower.py). Under torchrun (RANK and WORLD_SIZE set) every process runs this program, the
 group is torchrun's and rank 0's resolved config is handed to the rest. A rank that dies stops the
 group: exit 1 with one line naming the rank; a restart resumes from the last checkpoint.
 """
@@ -42,7 +42,6 @@ import time
 
 from selfdreamer.common.config import ConfigError, check_device
 from selfdreamer.common.config import cli
-from selfdreamer.common.config.net import check_secure_endpoints, session_kwargs
 from selfdreamer.common.runlock import RunLock
 from selfdreamer.protocol.session import TransportError
 
@@ -83,9 +82,8 @@ def flag_values(args, placement=None) -> dict:
             raise ConfigError(f"cloud.learners: --learners {learners} but torchrun started {placement.world} "
                               f"ranks (WORLD_SIZE) (allowed: {placement.world}, or leave --learners out)")
         learners = placement.world
-    return {"cloud.workers": args.workers, "cloud.listen": args.listen, "env.task": args.task,
-            "cloud.logdir": args.logdir, "cloud.deadline_s": args.deadline, "transport.secure": args.secure,
-            "cloud.connect": tuple(args.connect) if args.connect else None, "cloud.learners": learners}
+    return cli.flag_values(args, cli.CLOUD_FLAGS, connect=tuple(args.connect) if args.connect else None,
+                           learners=learners)
 
 
 def build_config(args, placement=None):
@@ -99,10 +97,7 @@ def build_config(args, placement=None):
 def run_config(args, cfg, placement=None):
     """The config this start runs with: `cfg` for a new run, or the resumed run's (refusing what may not change)."""
     from selfdreamer.common.config.resume import Command, open_run
-    values = {k: v for k, v in flag_values(args, placement).items() if v is not None}
-    for flag, key in (("run_id", "transport.run_id"), ("algo", "agent.algo"), ("device", "train.device")):
-        if getattr(args, flag) is not None:
-            values[key] = getattr(args, flag)
+    values = {**flag_values(args, placement), **cli.flag_values(args, cli.CONFIG_FLAGS)}
     command = Command(args.preset, args.config or None, values, tuple(args.set))
     return open_run(cfg.cloud.logdir, cfg, command, program="selfdreamer-cloud", new_run=args.new_run)
 
@@ -121,49 +116,6 @@ def print_config(argv) -> int:
         return cli.fail("selfdreamer-cloud", exc)
     sys.stdout.write(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
     return 0
-
-
-def load_cloud_identity(folder: str):
-    """The cloud's identity of --secure, checked: role, and a signing key that matches its public half."""
-    from selfdreamer.common.identity import load_identity
-    ident = load_identity(folder)
-    if ident.role != "cloud":
-        raise ValueError(f"transport.secure: {folder} holds the identity {ident.name!r} ({ident.role}); "
-                         "the cloud needs DIR/cloud")
-    return ident
-
-
-def make_signer(ident):
-    """The weights signer (load_identity has checked that it pairs with the edges' public key)."""
-    from selfdreamer.protocol.signing import Signer, load_signing_key
-    signer = Signer(load_signing_key(ident.signing_key))
-    log.info("weights are signed with key %s", signer.key_id)
-    return signer
-
-
-def session_spec(cfg, ident=None):
-    """Client of --connect routers, or the embedded router; with an identity, mTLS and access control."""
-    from selfdreamer.protocol.session import SessionSpec
-    kw = session_kwargs(cfg.transport, ident)
-    if cfg.cloud.connect:
-        if ident is not None:
-            check_secure_endpoints("cloud.connect", cfg.cloud.connect)
-        return SessionSpec(mode="client", connect=tuple(cfg.cloud.connect), **kw)
-    # transport.listen adds endpoints (e.g. tls/... beside tcp/...); transport.connect joins a router mesh
-    listen = (cfg.cloud.listen, *cfg.transport.listen)
-    if ident is not None:
-        check_secure_endpoints("cloud.listen", (*listen, *cfg.transport.connect))
-        kw["access_control"] = router_access_control(ident)
-    return SessionSpec(mode="router", listen=listen, connect=tuple(cfg.transport.connect), **kw)
-
-
-def router_access_control(ident) -> str:
-    """The router's access control (JSON) from the identities the cloud's folder lists."""
-    import json
-    from selfdreamer.protocol.acl import access_control
-    log.info("access control: default deny; edges %s; readers %s", ", ".join(ident.edges) or "none",
-             ", ".join(ident.readers) or "none")
-    return json.dumps(access_control(ident.edges, ident.readers))
 
 
 def main(argv=None) -> int:
@@ -187,6 +139,7 @@ def main(argv=None) -> int:
         cfg = build_config(args, placement)          # everything is checked before anything is written
         check_device(cfg.train.device)
         ranks.check_devices(cfg.train.device, placement.local_world if placement else cfg.cloud.learners)
+        from .session import load_cloud_identity, make_signer, session_spec
         ident = load_cloud_identity(cfg.transport.secure) if cfg.transport.secure else None
         spec = session_spec(cfg, ident)
         signer = make_signer(ident) if ident is not None else None
@@ -208,7 +161,7 @@ def main(argv=None) -> int:
 
     from selfdreamer.protocol.transport import Transport
     from .checkpoint import CheckpointError
-    from .server import CloudServer, RankFailure
+    from .server import CloudServer
     server = group = None
     clean = False
     try:
@@ -226,7 +179,7 @@ def main(argv=None) -> int:
                 return code
             finally:
                 server.close()
-    except RankFailure as exc:
+    except ranks.RankFailure as exc:
         return rank_failed(group, str(exc))
     except TransportError as exc:
         if group is not None and group.failure:
@@ -268,7 +221,7 @@ def rank_failed(group, message: str) -> int:
 
 
 def follower_main(args, placement) -> int:
-    """A learner rank > 0 (spawned by rank 0, or by torchrun): no session, no files, training only."""
+    """A learner rank > 0 (spawned by rank 0, or by torchrun): no session, training and its stats rows only."""
     from . import ranks
     for sig in (signal.SIGTERM, signal.SIGINT):      # rank 0 decides when the group stops
         signal.signal(sig, signal.SIG_IGN)

@@ -11,8 +11,12 @@ Two halves:
 A chunk that can never be valid gets `rejected` with a reason naming the field (the edge then
 quarantines it). Overload answers the transport's `busy` error, which the edge retries: the
 workers' queue is full, or one edge is over its own share (fairness.py: at most
-cloud.edge_max_in_flight of its queries accepted and unanswered, at most cloud.edge_bytes_per_s
-with bursts of cloud.edge_burst_bytes), so that one flooding edge cannot starve the others.
+cloud.edge_max_in_flight of its queries accepted and unanswered, at most cloud.edge_rate's policy
+steps and bytes a second, fairness.edge_rate), so that one flooding edge cannot starve the others.
+These per-edge checks run before the shared queue (`_admit`, the transport's gate on the network's
+thread), so a flood is refused at the door and never fills the queue in front of the other edges.
+With transport.secure an edge's episode ids must start with its own id (Rules.own_ids): the
+store de-duplicates by episode id, and no edge may store under another's.
 
 A full disk is overload too, never a rejection (the edge would quarantine a good chunk): below
 cloud.min_free_bytes (store.FreeSpace, checked here and again in the worker right before the
@@ -31,16 +35,17 @@ import os
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from selfdreamer.common.config.tasks import canonical_task, wire_task  # noqa: F401  (re-exported)
+from selfdreamer.common.config.tasks import canonical_task, wire_task
 from selfdreamer.common.metrics import LogLimiter
 from selfdreamer.protocol import Ack, EpisodeChunk, ProtocolError, decode, encode, keys
-from selfdreamer.protocol.netvalues import BUSY, STORAGE_FULL, busy
+from selfdreamer.protocol.busy import BUSY, STORAGE_FULL, busy
+from selfdreamer.protocol.transport_api import TransportAPI
 
-from .fairness import RATE, EdgeLimiter
+from .fairness import RATE, EdgeLimiter, edge_rate
 
 log = logging.getLogger(__name__)
 
@@ -52,12 +57,15 @@ class Rules:
     image_size: int
     max_bytes: int
     periods: tuple[int, ...] = ()  # cloud.accept_periods: the mask periods accepted; empty accepts any
+    # episode ids must be in the sender's namespace (`<edge_id>-...`, what edges make), so that the
+    # store's de-duplication key (the episode id) is one edge's own: on with transport.secure
+    own_ids: bool = False
 
     @classmethod
     def of(cls, cfg, run_id: str) -> "Rules":
         """The rules of a run's config (the cloud's, or the single-process loop's)."""
         return cls(run_id, wire_task(cfg.env.task), cfg.env.image_size, cfg.cloud.max_chunk_bytes,
-                   tuple(cfg.cloud.accept_periods))
+                   tuple(cfg.cloud.accept_periods), own_ids=bool(cfg.transport.secure))
 
 
 @dataclass(frozen=True)
@@ -87,6 +95,9 @@ def check_chunk(chunk: EpisodeChunk, rules: Rules, key_edge: str) -> str:
         return f"EpisodeChunk.run_id: {chunk.run_id!r}, this cloud serves run {rules.run_id!r}"
     if key_edge and chunk.edge_id != key_edge:
         return f"EpisodeChunk.edge_id: {chunk.edge_id!r} sent on the ingest key of edge {key_edge!r}"
+    if rules.own_ids and key_edge and not chunk.episode_id.startswith(key_edge + "-"):
+        return (f"EpisodeChunk.episode_id: {chunk.episode_id!r} is not in the namespace of edge {key_edge!r} "
+                f"(its episode ids start with '{key_edge}-')")
     if rules.task and canonical_task(chunk.task) != rules.task:
         return f"EpisodeChunk.task: {chunk.task!r}, this run trains {rules.task!r}"
     if rules.periods and chunk.period not in rules.periods:
@@ -154,15 +165,6 @@ class IngestCounters:
     policy_steps: int = 0
     reject_reasons: Counter = field(default_factory=Counter)
 
-    def as_dict(self) -> dict[str, float]:
-        return {"ingest_requests": self.requests, "chunks_stored": self.stored,
-                "chunks_duplicate": self.duplicates, "chunks_rejected": self.rejected,
-                "ingest_busy": self.busy, "ingest_busy_edge_in_flight": self.busy_edge_in_flight,
-                "ingest_busy_edge_rate": self.busy_edge_rate, "ingest_busy_storage": self.busy_storage,
-                "ingest_store_errors": self.store_errors, "ingest_errors": self.errors,
-                "bytes_received": self.bytes_received,
-                "bytes_stored": self.bytes_stored, "policy_steps_stored": self.policy_steps}
-
 
 class IngestService:
     """The ingest queryable. `pool` has `submit(token, key_edge, raw) -> bool` and calls
@@ -170,59 +172,87 @@ class IngestService:
     those of CloudConfig (fairness.py); a negative one raises ValueError naming its key. `space`
     (a store.FreeSpace, or None) refuses every query with `busy: storage full` while it is full."""
 
-    def __init__(self, transport, run_id: str, pool, *, queue_size: int = 256,
+    def __init__(self, transport: TransportAPI, run_id: str, pool, *, queue_size: int = 256,
                  max_bytes: int = 32 << 20, on_stored=None, pending_timeout_s: float = 120.0,
                  edge_max_in_flight: int = 8, edge_bytes_per_s: float = 0.0, edge_burst_bytes: int = 64 << 20,
-                 edge_table_size: int = 4096, clock=time.monotonic, space=None):
-        self.fair = EdgeLimiter(edge_max_in_flight, edge_bytes_per_s, edge_burst_bytes, edge_table_size, clock)
+                 edge_table_size: int = 4096, clock=time.monotonic, space=None, edge_steps_per_s: float = 0.0,
+                 edge_burst_steps: float = 0.0):
+        self.fair = EdgeLimiter(edge_max_in_flight, edge_bytes_per_s, edge_burst_bytes, edge_table_size, clock,
+                                steps_per_s=edge_steps_per_s, burst_steps=edge_burst_steps)
         self.run_id, self.pool, self.max_bytes, self.space = run_id, pool, max_bytes, space
         self._errors = LogLimiter(log, every_s=30.0)
         self.on_stored = on_stored or (lambda result: None)
         self.pending_timeout_s = pending_timeout_s
-        self.counters = IngestCounters()
+        self.tally = IngestCounters()
         self._pending: dict[int, tuple[object, float, str]] = {}     # token -> (request, since, edge)
         self._tokens = itertools.count()
         self._lock = threading.Lock()
         self._last_log = 0.0
         pool.on_result = self._on_result
-        self._handle = transport.serve(keys.ingest_all(run_id), self._on_request, queue_size=queue_size)
+        # the per-edge limits run before the shared queue (the gate, on the network's thread): one
+        # edge's flood is refused at the door and never fills the queue in front of the others
+        self._handle = transport.serve(keys.ingest_all(run_id), self._on_request, queue_size=queue_size,
+                                       gate=self._admit, on_full=self._on_full)
 
-    def _on_request(self, req) -> None:
+    @classmethod
+    def of(cls, cfg, transport: TransportAPI, pool, space=None, on_stored=None) -> "IngestService":
+        """The cloud's ingest, with the limits of its config."""
+        c, rate = cfg.cloud, edge_rate(cfg)
+        return cls(transport, cfg.transport.run_id, pool, queue_size=c.ingest_queue, max_bytes=c.max_chunk_bytes,
+                   on_stored=on_stored, edge_max_in_flight=c.edge_max_in_flight, edge_bytes_per_s=rate.bytes_per_s,
+                   edge_burst_bytes=rate.burst_bytes, edge_table_size=c.edge_table_size, space=space,
+                   edge_steps_per_s=rate.steps_per_s, edge_burst_steps=rate.burst_steps)
+
+    def _admit(self, req) -> bool:
+        """Before the shared queue: answer what can be answered without a worker; True queues the
+        query, its edge's slot taken."""
         with self._lock:
-            self.counters.requests += 1
-            self.counters.bytes_received += len(req.payload)
+            self.tally.requests += 1
+            self.tally.bytes_received += len(req.payload)
         try:
             key_edge = keys.who_of(self.run_id, req.key)
         except ProtocolError as exc:
             self._reply(req, IngestResult("rejected", f"key: {exc}", nbytes=len(req.payload)))
-            return
+            return False
         if len(req.payload) > self.max_bytes:       # no need to ship it to a worker
             self._reply(req, IngestResult("rejected", f"oversized: {len(req.payload)} bytes > "
                                           f"cloud.max_chunk_bytes {self.max_bytes}", nbytes=len(req.payload)))
-            return
+            return False
         if self.space is not None and self.space.full():     # not handed to a worker: retried later
             with self._lock:
-                self.counters.busy_storage += 1
+                self.tally.busy_storage += 1
             req.reply_error(busy(STORAGE_FULL))
-            self._expire()
-            return
+            return False
         why = self.fair.admit(key_edge, len(req.payload))
         if why:                                     # over this edge's share: not stored, retried later
             with self._lock:
                 if why == RATE:
-                    self.counters.busy_edge_rate += 1
+                    self.tally.busy_edge_rate += 1
                 else:                               # IN_FLIGHT, or the edge table full of busy edges
-                    self.counters.busy_edge_in_flight += 1
+                    self.tally.busy_edge_in_flight += 1
             req.reply_error(BUSY)
-            self._expire()
-            return
+            return False
+        return True
+
+    def _on_full(self, req) -> None:
+        """The shared queue was full: the slot _admit took is given back, the edge retries."""
+        try:
+            self.fair.release(keys.who_of(self.run_id, req.key))
+        except ProtocolError:
+            pass
+        with self._lock:
+            self.tally.busy += 1
+        req.reply_error(BUSY)
+
+    def _on_request(self, req) -> None:
+        key_edge = keys.who_of(self.run_id, req.key)      # _admit checked it
         token = next(self._tokens)
         with self._lock:
             self._pending[token] = (req, time.monotonic(), key_edge)
         if not self.pool.submit(token, key_edge, req.payload):
             with self._lock:
                 self._pending.pop(token, None)
-                self.counters.busy += 1
+                self.tally.busy += 1
             self.fair.release(key_edge)
             req.reply_error(BUSY)
         self._expire()
@@ -233,6 +263,8 @@ class IngestService:
         if entry is None:
             return                                  # expired: the edge has retried already
         self.fair.release(entry[2])
+        if result.status == "stored":
+            self.fair.charge_steps(entry[2], result.policy_steps)
         self._reply(entry[0], result)
 
     def _reply(self, req, result: IngestResult) -> None:
@@ -240,7 +272,7 @@ class IngestService:
             self._reply_busy(req, result)
             return
         with self._lock:
-            c = self.counters
+            c = self.tally
             if result.status == "stored":
                 c.stored += 1
                 c.bytes_stored += result.nbytes
@@ -263,11 +295,11 @@ class IngestService:
         """Not stored, not the chunk's fault: `busy: <reason>`, so the edge keeps it and retries."""
         with self._lock:
             if result.status == "busy":
-                self.counters.busy_storage += 1
+                self.tally.busy_storage += 1
             else:
-                self.counters.errors += 1
+                self.tally.errors += 1
             if result.detail and result.status == "busy":
-                self.counters.store_errors += 1
+                self.tally.store_errors += 1
         if result.detail:                           # the write itself failed (or the worker did)
             if result.reason == STORAGE_FULL and self.space is not None:
                 self.space.note_full()              # refuse at the door until there is room again
@@ -279,7 +311,7 @@ class IngestService:
         now = time.monotonic()                      # rate-limited: a flood of junk must not flood the log
         if now - self._last_log > 1.0:
             self._last_log = now
-            log.warning("rejected a chunk on %s: %s (%d rejected so far)", key, reason, self.counters.rejected)
+            log.warning("rejected a chunk on %s: %s (%d rejected so far)", key, reason, self.tally.rejected)
 
     def _expire(self) -> None:
         now = time.monotonic()
@@ -294,11 +326,13 @@ class IngestService:
         with self._lock:
             return len(self._pending)
 
-    def snapshot(self) -> dict[str, float]:
+    def counters(self) -> dict[str, float]:
+        """IngestCounters' totals, and the queries pending and edges tracked now."""
         with self._lock:
-            out = {k: float(v) for k, v in self.counters.as_dict().items()}
-            out["ingest_pending"] = float(len(self._pending))
-        out["ingest_edges_tracked"] = float(len(self.fair))
+            out = {f.name: float(getattr(self.tally, f.name)) for f in fields(IngestCounters)
+                   if f.name != "reject_reasons"}
+            out["pending"] = float(len(self._pending))
+        out["edges_tracked"] = float(len(self.fair))
         return out
 
     def close(self) -> None:

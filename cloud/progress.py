@@ -4,13 +4,15 @@
     'env 12k/100k (12%) 850/s | upd 450 (4.1/s) | policy v9 lag 6 | return 31.2 eval 40.5 ± 3.1 | '
     'edges 2/3 | up 2.1 MB wire / 88 MB raw (42x) | down 1.4 MB/edge | ETA 1m43s'
 
-`record` is the stats record the cloud writes to metrics.jsonl (cloud/server.py, METRICS_FIELDS);
-`edge_counters` the last EdgeStats counters of each edge (the cloud keeps them: raw_bytes, wire_bytes
-are the edges' own counts, the only place the raw frame bytes are known), which give the savings
-(raw / wire). Missing numbers are left out. `CloudProgress` logs the line at INFO (stderr) at most
-every `every_s` seconds, from the stats clock, with the env-step rate over the interval since its
-last line for the ETA to train.steps, and the last train / eval returns (a stats record's
-train_return covers only the episodes since the previous record, often none).
+`record` is the stats row the cloud writes to metrics.jsonl (cloud/telemetry/schema.py names its
+fields); `edge_counters` the last EdgeStats counters of each edge (the cloud keeps them: raw_bytes,
+wire_bytes are the edges' own counts, the only place the raw frame bytes are known), which give the
+savings (raw / wire). Missing numbers are left out. A learner that is not training says why, right
+after its updates (the row's learner_waiting): `upd 0 (0.0/s) | waiting for data: 22 of 50 prefill
+policy steps`. `CloudProgress` logs the line at INFO (stderr) at most every `every_s` seconds, from
+the stats clock, with the env-step rate over the interval since its last line for the ETA to
+train.steps, and the last train / eval returns (a stats record's train_return covers only the
+episodes since the previous record, often none).
 """
 from __future__ import annotations
 
@@ -61,8 +63,12 @@ def progress_line(rec: dict, total_steps: float = 0, edge_counters: dict | None 
         parts.append(f"env {human(env)}{of}" + (f" {human(rate)}/s" if rate is not None else ""))
     if g("updates") is not None:
         ups = f" ({g('updates_per_s'):.1f}/s)" if g("updates_per_s") is not None else ""
-        wait = f" waiting for prefill {human(prefill)}" if prefill and env is not None and env < prefill else ""
+        why = rec.get("learner_waiting")
+        wait = f" waiting for prefill {human(prefill)}" if not why and prefill and env is not None and env < prefill \
+            else ""
         parts.append(f"upd {human(g('updates'))}{ups}{wait}")
+        if isinstance(why, str) and why:
+            parts.append(why)
     if g("policy_version") is not None:
         lag = f" lag {g('policy_lag_updates_max'):.0f}" if g("policy_lag_updates_max") is not None else ""
         parts.append(f"policy v{g('policy_version'):.0f}{lag}")

@@ -9,15 +9,24 @@ Why a budget: the edge's share of the policy (encoder + RSSM + actor) is megabyt
 P=2 is a fraction of one (benchmarks/results/link_budget.json), so sending weights on a fixed clock
 makes the downlink, not the frames, the larger stream. Every edge receives every broadcast, so per edge
 
-    downlink = sum of the published message sizes (+ its share of `latest` replies)
+    downlink = sum of the published message sizes (+ the `latest` replies of a typical edge)
     uplink   = chunk bytes stored / edges that sent them
 
 and a publish is due only when at least `every` updates have passed AND the downlink after it would
 stay <= budget x uplink (the next message estimated by the last delta, or FIRST_DELTA_GUESS of the
-full one before any). The first publish is exempt
-(an edge must leave the random policy). The cadence therefore adapts to how much data comes in, and
-the cost -- the policy lag of the data, in learner updates -- is measured by `lag()` and reported in
-metrics.jsonl.
+full one before any). The cadence therefore adapts to how much data comes in, and the cost -- the
+policy lag of the data, in learner updates -- is measured by `lag()` and reported in metrics.jsonl.
+
+Three kinds of publish are exempt from the budget: the first (an edge must leave the random
+policy); the next due one after `release()`, which the cloud calls when the edges, paused for the
+learner (edge.max_cloud_lag), are about to go on -- they sent nothing while paused, so the uplink
+did not grow, and without it they would resume acting with the policy of before the pause; and any
+due one once the newest version is HOLD_INTERVALS x `every` updates old, so the budget never holds
+a run at one version for long while the learner moves on. The latter two are counted
+(`budget_exempt`) when the budget would have put them off.
+
+A publish whose version record cannot be written (a full disk: `try_publish`) is put off for
+RETRY_S and counted (`publish_failures`): publishing unrecorded could reuse a version after a restart.
 
 A lean downlink (`delta`, cloud.weights_delta): instead of the whole policy, a PolicyDelta against
 a version the edges hold (protocol/README.md, kind 8). The publisher keeps the tensors it published
@@ -27,11 +36,20 @@ statistics; without them, the previous version), or a full PolicyWeights when no
 the history. "lossless": the exact bit-pattern difference of the float16 (float32) tensors;
 "quantized": tensors of 2+ dims move in steps of 2 x quant_tol x rms towards the learner's float32
 values, so an edge's copy stays within quant_tol x rms (+ one ulp) of them; error feedback: each
-version starts from what the edges hold, so the error never accumulates (common/weights.py
+version starts from what the edges hold, so the error never accumulates (protocol/delta.py
 quantized_delta). An edge whose version is not a delta's base asks `weights/latest` with a
 WeightsQuery naming its version: the answer is an exact delta from it while it is in the history,
 else a full snapshot (also on join, after a checksum mismatch, or to a query without payload).
 int8 weights are always full.
+
+One edge cannot exhaust the downlink (issue 19): `latest` replies are counted against the edge
+that asked (by the WeightsQuery's edge_id; a query without payload is the anonymous ""), and the
+shared budget above adds only the lower median of those per-edge totals, so a minority of edges
+querying without pause moves nothing; and each id gets at most one full snapshot per
+`full_every_s` (cloud.latest_full_every_s): a sooner one is answered with the error `rate limited:
+...` (the edge asks again later; deltas and `current` answers are not limited). Ids are
+self-declared, so an attacker naming an honest edge can delay that edge's full snapshots (not its
+broadcasts); the table of ids is bounded (LATEST_IDS, least recent forgotten).
 
 Broadcasts use DROP (a hung edge must never stall the learner); a missed version is fetched from
 `weights/latest`. With no live edge nothing is broadcast (the queryable serves whoever joins).
@@ -45,6 +63,7 @@ restart continues above it.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -53,11 +72,13 @@ from typing import NamedTuple
 
 from selfdreamer.common.config.net import WEIGHT_DELTAS
 from selfdreamer.common.fsutil import atomic_write
-from selfdreamer.common.weights import export_policy, lossless_delta, quantized_delta
+from selfdreamer.common.metrics import LogLimiter
+from selfdreamer.common.weights import export_policy, fingerprint
 from selfdreamer.protocol import (PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode, encode,
                                   keys)
-from selfdreamer.protocol.delta import tensor_digest
+from selfdreamer.protocol.delta import lossless_delta, quantized_delta, tensor_digest
 from selfdreamer.protocol.messages import DELTA_DTYPES
+from selfdreamer.protocol.transport_api import TransportAPI
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +88,10 @@ REPLY_CACHE = 8               # catch-up deltas kept encoded: edges that missed 
 # Measured (benchmarks/results/weights_delta_paper.json, 100-300 updates apart): lossless 0.84-0.89,
 # quantized 0.11-0.31 for weights_quant_tol 0.1-0.02. Too low a guess overspends one delta, once.
 FIRST_DELTA_GUESS = {"off": 1.0, "lossless": 0.9, "quantized": 0.3}
+LATEST_IDS = 4096             # edge ids whose latest replies are tracked (least recent forgotten)
+HOLD_INTERVALS = 10           # a version HOLD_INTERVALS x `every` updates old is replaced whatever the budget
+RETRY_S = 5.0                 # a publish whose version record could not be written waits this long
+NO_PUBLISHER = {"version": 0.0, "publish_failures": 0.0}    # counters() before the learner (and so a publisher) exists
 
 
 class Held(NamedTuple):
@@ -78,9 +103,15 @@ class Held(NamedTuple):
 
 
 class WeightsPublisher:
-    def __init__(self, transport, run_id: str, fingerprint: str, *, dtype: str = "float16",
+    def __init__(self, transport: TransportAPI, run_id: str, fingerprint: str, *, dtype: str = "float16",
                  every: int = 100, budget: float = 1.0, signer=None, version_file: str | None = None,
-                 delta: str = "off", quant_tol: float = 0.0, history_bytes: int = 64 << 20):
+                 delta: str = "off", quant_tol: float = 0.0, history_bytes: int = 64 << 20,
+                 full_every_s: float = 0.0, clock=time.monotonic):
+        if not (math.isfinite(full_every_s) and full_every_s >= 0):
+            raise ValueError(f"cloud.latest_full_every_s: must be >= 0, got {full_every_s}")
+        self.full_every_s, self.clock = float(full_every_s), clock
+        self.latest_limited = 0                 # full snapshots refused: the edge had one too recently
+        self._by_edge: OrderedDict[str, list] = OrderedDict()   # id -> [latest bytes, last full (clock)]
         if every < 1:
             raise ValueError(f"cloud.publish_every: must be >= 1, got {every}")
         if budget <= 0:
@@ -99,7 +130,11 @@ class WeightsPublisher:
         self.last_updates = -1
         self.published_bytes = 0                # sum of broadcast sizes (what each edge receives)
         self.latest_bytes = 0                   # bytes served by the latest queryable
-        self.publishes = self.latest_queries = self.skipped_budget = 0
+        self.publishes = self.latest_queries = self.skipped_budget = self.budget_exempt = 0
+        self.publish_failures = 0               # publishes put off: the version record could not be written
+        self.retry_at = 0.0                     # ... until then (time.monotonic)
+        self._released = False                  # release(): the next due publish ignores the budget
+        self._errors = LogLimiter(log, every_s=30.0)
         self.full_bytes = self.delta_bytes = 0  # broadcast bytes by kind (published_bytes = their sum)
         self.full_publishes = self.delta_publishes = 0
         self.latest_full = self.latest_delta = 0          # latest replies by kind
@@ -117,17 +152,25 @@ class WeightsPublisher:
         self._lock = threading.Lock()
         self._handle = transport.serve(keys.weights_latest(run_id), self._on_latest, queue_size=16)
 
+    @classmethod
+    def of(cls, cfg, transport: TransportAPI, action_dim: int, logdir: str, signer=None) -> "WeightsPublisher":
+        """The cloud's publisher of a policy with `action_dim` actions, its version record in `logdir`."""
+        fp = fingerprint(cfg.model, action_dim, cfg.agent.mask_aware)
+        return cls(transport, cfg.transport.run_id, fp, dtype=cfg.cloud.weights_dtype, every=cfg.cloud.publish_every,
+                   budget=cfg.cloud.downlink_budget, signer=signer,
+                   version_file=os.path.join(logdir, "weights-version"), **cls.options(cfg.cloud))
+
     @staticmethod
     def options(cloud_cfg) -> dict:
         """The keyword arguments of cloud.weights_delta / weights_quant_tol / weights_history_bytes."""
         return {"delta": cloud_cfg.weights_delta, "quant_tol": cloud_cfg.weights_quant_tol,
-                "history_bytes": cloud_cfg.weights_history_bytes}
+                "history_bytes": cloud_cfg.weights_history_bytes, "full_every_s": cloud_cfg.latest_full_every_s}
 
     # -- the latest queryable ----------------------------------------------------------------
     def _on_latest(self, req) -> None:
         """No payload: the full snapshot. A WeightsQuery: a delta from its held version when that is
         in the history, an error `current` when it holds the newest, else the full snapshot."""
-        held = -1
+        held, who = -1, ""
         if req.payload:
             try:
                 query = decode(req.payload, expect=WeightsQuery)
@@ -136,7 +179,7 @@ class WeightsPublisher:
             except ProtocolError as exc:
                 req.reply_error(f"bad weights query: {exc}".encode()[:1024])
                 return
-            held = query.held_version
+            held, who = query.held_version, query.edge_id
         with self._lock:
             version = self._newest
         if version == 0 or (self._latest is None and version not in self._history):
@@ -148,8 +191,14 @@ class WeightsPublisher:
         data = self._delta_reply(held, version) if 0 < held < version else None
         kind = "delta"
         if data is None:
+            wait = self._full_wait(who)
+            if wait > 0:
+                req.reply_error(f"rate limited: one full snapshot per {self.full_every_s:g} s per edge "
+                                f"(cloud.latest_full_every_s); ask again in {wait:.1f} s".encode())
+                return
             data, kind = self._full_snapshot(), "full"
         with self._lock:
+            self._edge_entry(who)[0] += len(data)
             self.latest_queries += 1
             self.latest_bytes += len(data)
             if kind == "full":
@@ -159,6 +208,36 @@ class WeightsPublisher:
                 self.latest_delta += 1
                 self.latest_delta_bytes += len(data)
         req.reply(data)
+
+    def _edge_entry(self, who: str) -> list:
+        """(lock held) The ledger entry of one id, made and moved to the end (most recent)."""
+        entry = self._by_edge.get(who)
+        if entry is None:
+            entry = self._by_edge[who] = [0, -math.inf]
+            while len(self._by_edge) > LATEST_IDS:
+                self._by_edge.popitem(last=False)
+        self._by_edge.move_to_end(who)
+        return entry
+
+    def _full_wait(self, who: str) -> float:
+        """0 if `who` may have a full snapshot now (then it is charged), else the seconds to wait."""
+        if self.full_every_s <= 0:
+            return 0.0
+        now = self.clock()
+        with self._lock:
+            entry = self._edge_entry(who)
+            wait = entry[1] + self.full_every_s - now
+            if wait > 0:
+                self.latest_limited += 1
+                return wait
+            entry[1] = now
+        return 0.0
+
+    def _typical_latest(self) -> float:
+        """The lower median of the per-edge latest bytes: what one more edge costs, not the loudest."""
+        with self._lock:
+            values = sorted(e[0] for e in self._by_edge.values())
+        return float(values[(len(values) - 1) // 2]) if values else 0.0
 
     def _full_snapshot(self) -> bytes:
         with self._lock:
@@ -190,16 +269,41 @@ class WeightsPublisher:
 
     # -- cadence -----------------------------------------------------------------------------
     def downlink_per_edge(self, edges: int) -> float:
-        return self.published_bytes + self.latest_bytes / max(1, edges)
+        return self.published_bytes + min(self.latest_bytes / max(1, edges), self._typical_latest())
 
     def due(self, updates: int, uplink_per_edge: float, edges: int = 1) -> bool:
         if self.version == 0:
             return True
-        if updates - self.last_updates < self.every:
+        if updates - self.last_updates < self.every or time.monotonic() < self.retry_at:
             return False
         estimate = self._estimate or self.last_size * FIRST_DELTA_GUESS[self.delta]
-        if self.downlink_per_edge(edges) + estimate > self.budget * uplink_per_edge:
-            self.skipped_budget += 1
+        if self.downlink_per_edge(edges) + estimate <= self.budget * uplink_per_edge:
+            return True
+        held = updates - self.last_updates >= HOLD_INTERVALS * self.every
+        if self._released or held:
+            self.budget_exempt += 1
+            log.info("weights v%d due over the downlink budget, sent anyway: %s", self.version + 1,
+                     "the edges resume after a pause for the learner" if self._released else
+                     f"v{self.version} is {updates - self.last_updates} updates old")
+            return True
+        self.skipped_budget += 1
+        return False
+
+    def release(self) -> None:
+        """The edges resume after pausing for the learner: the next due publish ignores the budget."""
+        self._released = True
+
+    def try_publish(self, policy, updates: int, env_steps: int, live_edges: int = 1, held_versions=None) -> bool:
+        """publish(), except that a version record that cannot be written (OSError: a full disk) puts
+        it off for RETRY_S, logged with the path and counted; False then."""
+        try:
+            self.publish(policy, updates, env_steps, live_edges, held_versions)
+        except OSError as exc:
+            self.publish_failures += 1
+            self.retry_at = time.monotonic() + RETRY_S
+            self._errors.error(("publish", exc.errno), "weights v%d not published: its version record %s "
+                               "could not be written: %s (%d put off so far); trying again in %.0fs",
+                               self.version + 1, self.version_file, exc, self.publish_failures, RETRY_S)
             return False
         return True
 
@@ -236,6 +340,7 @@ class WeightsPublisher:
             while len(self._updates_of) > 10_000:
                 self._updates_of.popitem(last=False)
         self.last_updates, self.last_size, self.last_base = updates, len(data), base
+        self._released = False
         if base:
             self._estimate = len(data)
         self.last_publish_time = time.time()
@@ -302,28 +407,25 @@ class WeightsPublisher:
         base = self.updates_of(version)
         return None if base is None else updates_now - base
 
-    def stats(self, edges: int) -> dict[str, float]:
-        out = {"policy_version": float(self.version), "weights_publishes": float(self.publishes),
-               "weights_bytes": float(self.last_size), "downlink_bytes_per_edge": self.downlink_per_edge(edges),
-               "weights_published_bytes": float(self.published_bytes), "weights_latest_bytes": float(self.latest_bytes),
-               "weights_latest_queries": float(self.latest_queries),
-               "weights_skipped_budget": float(self.skipped_budget)}
-        if self.delta != "off":               # (only then: metrics.jsonl documents every key it writes)
+    def counters(self, edges: int = 1) -> dict[str, float]:
+        """Totals since the run began (restored on resume); downlink_per_edge with `edges` edges seen.
+        The delta counters only with cloud.weights_delta on (metrics.jsonl then has those fields)."""
+        out = {"version": float(self.version), "publishes": float(self.publishes), "last_size": float(self.last_size),
+               "downlink_per_edge": self.downlink_per_edge(edges), "published_bytes": float(self.published_bytes),
+               "latest_bytes": float(self.latest_bytes), "latest_queries": float(self.latest_queries),
+               "skipped_budget": float(self.skipped_budget), "budget_exempt": float(self.budget_exempt),
+               "publish_failures": float(self.publish_failures), "latest_limited": float(self.latest_limited)}
+        if self.delta != "off":
             with self._lock:
-                versions = len(self._history)
-            out.update({"weights_full_bytes": float(self.full_bytes), "weights_delta_bytes": float(self.delta_bytes),
-                        "weights_full_publishes": float(self.full_publishes),
-                        "weights_delta_publishes": float(self.delta_publishes),
-                        "weights_latest_full": float(self.latest_full),
-                        "weights_latest_delta": float(self.latest_delta),
-                        "weights_latest_full_bytes": float(self.latest_full_bytes),
-                        "weights_latest_delta_bytes": float(self.latest_delta_bytes),
-                        "weights_history_versions": float(versions)})
+                out["history_versions"] = float(len(self._history))
+            out.update({k: float(getattr(self, k)) for k in ("full_bytes", "delta_bytes", "full_publishes",
+                                                             "delta_publishes", "latest_full", "latest_delta",
+                                                             "latest_full_bytes", "latest_delta_bytes")})
         return out
 
     _COUNTERS = ("published_bytes", "latest_bytes", "publishes", "last_size", "full_bytes", "delta_bytes",
                  "full_publishes", "delta_publishes", "latest_full", "latest_delta", "latest_full_bytes",
-                 "latest_delta_bytes", "latest_queries", "skipped_budget")
+                 "latest_delta_bytes", "latest_queries", "skipped_budget", "budget_exempt")
 
     def state_dict(self) -> dict:
         with self._lock:

@@ -119,7 +119,7 @@ def rank_seed(seed: int, rank: int, updates: int) -> int:
 
 class Group:
     def __init__(self, rank: int, world: int, device: str, timeout_s: float, store=None,
-                 local_world: int | None = None, children: "Children | None" = None):
+                 local_world: int | None = None, children: "RankProcesses | None" = None):
         """Join the group (blocks until all `world` ranks have). `store`: a TCPStore (rank 0 of our
         spawn hosts one); None reads MASTER_ADDR/MASTER_PORT (env://), as under torchrun."""
         self.rank, self.world = int(rank), int(world)
@@ -211,8 +211,8 @@ class Group:
         text = self.broadcast_bytes(json.dumps(config_to_dict(cfg)).encode() if self.main else None)
         return cfg if self.main else config_from_dict(json.loads(text))
 
-    def stats(self) -> dict[str, float]:
-        return {"learners": float(self.world), "allreduce_s": self.allreduce_s}
+    def counters(self) -> dict[str, float]:
+        return {"world": float(self.world), "allreduce_s": self.allreduce_s}
 
     def close(self, clean: bool = True) -> None:
         """Leave the group; rank 0 of our spawn then waits for its ranks (they exit on STOP), or
@@ -226,9 +226,67 @@ class Group:
             self.children.close(timeout=10.0 if clean else 0.0)
 
 
-def single_stats() -> dict[str, float]:
-    """Group.stats of a cloud with one learner."""
-    return {"learners": 1.0, "allreduce_s": 0.0}
+def single_counters() -> dict[str, float]:
+    """Group.counters of a learner alone."""
+    return {"world": 1.0, "allreduce_s": 0.0}
+
+
+class RankFailure(RuntimeError):
+    """A learner rank died: the group stopped (one line naming the rank)."""
+
+
+class RankControl:
+    """Rank 0's side of the control messages (None for `group`: a learner alone, and every call a
+    no-op): UPDATE before each update (SYNC + the learner's state first, the first time), WAIT at
+    most every HEARTBEAT_S while there is nothing to do, SYNC after a checkpoint, STOP at a clean end."""
+
+    def __init__(self, group: "Group | None"):
+        self.group = group
+        self.synced = False               # the other ranks hold this learner's state
+        self._last = 0.0
+
+    def tell(self, op: int, learner) -> None:
+        if self.group is None:
+            return
+        now = time.monotonic()
+        if op == WAIT and now - self._last < HEARTBEAT_S:
+            return
+        self._last = now
+        self.group.control(op, 0 if learner is None else learner.action_dim, 0 if learner is None else learner.updates)
+
+    def wait(self, learner) -> None:
+        self.tell(WAIT, learner)
+
+    def before_update(self, learner) -> None:
+        """Every rank now runs this update on its own batch."""
+        if self.group is None:
+            return
+        if not self.synced:
+            self.sync(learner)
+        self.tell(UPDATE, learner)
+
+    def sync(self, learner) -> None:
+        """Rank 0's learner state to the other ranks: they start (or go on) from exactly it."""
+        if self.group is None:
+            return
+        t0 = time.perf_counter()
+        self.tell(SYNC, learner)
+        self.group.broadcast_state(learner.state_dict())
+        first, self.synced = not self.synced, True
+        log.log(logging.INFO if first else logging.DEBUG, "learner state sent to %d rank(s) at update %d (%.2fs)",
+                self.group.world - 1, learner.updates, time.perf_counter() - t0)
+
+    def stop(self, learner) -> None:
+        """A clean end: STOP; a rank that died raises RankFailure instead (no final checkpoint then:
+        a restart resumes from the last one)."""
+        if self.group is None:
+            return
+        if self.group.failure:
+            raise RankFailure(self.group.failure)
+        self.tell(STOP, learner)
+
+    def counters(self) -> dict[str, float]:
+        return self.group.counters() if self.group is not None else single_counters()
 
 
 # ----------------------------------------------------------------------------------- spawning
@@ -238,7 +296,7 @@ def _describe_exit(rank: int, pid: int, code: int) -> str:
             "checkpoint; restart the cloud to resume from its last checkpoint")
 
 
-class Children:
+class RankProcesses:
     """Rank 0's spawned ranks 1..world-1, and the watchdog that notices one exiting."""
 
     def __init__(self, world: int, argv: list[str], port: int, on_failure: Callable[[str], None],
@@ -315,7 +373,7 @@ def start(world: int, argv: list[str], device: str, timeout_s: float, on_failure
         return Group(placement.rank, placement.world, device, timeout_s, local_world=placement.local_world)
     store = dist.TCPStore(LOOPBACK, 0, world, True, timeout=datetime.timedelta(seconds=timeout_s),
                           wait_for_workers=False)
-    children = Children(world, argv, store.port, on_failure)
+    children = RankProcesses(world, argv, store.port, on_failure)
     try:
         return Group(0, world, device, timeout_s, store=store, local_world=world, children=children)
     except BaseException:

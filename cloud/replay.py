@@ -9,6 +9,8 @@ from the episode's start has such a frame, even when a sampled sequence starts o
 Chunks of one episode may arrive in any order; an episode is sampled only over the contiguous run
 of present steps that starts at its first step. Sampling follows the reference: a uniform episode
 among those long enough, then a uniform start inside it. Eval chunks never enter the replay.
+With train.max_edge_share (EdgeShare) below 1, an edge whose episodes would be more than that share
+of a batch has its episodes drawn less often, so a flooding edge cannot own what the learner trains on.
 
 Memory (ReplayMemory): at most `capacity` steps and `max_bytes` bytes are held, the oldest
 episodes dropped from memory (never from disk) beyond. "auto" (train.replay_capacity) sets both
@@ -24,6 +26,7 @@ import logging
 import math
 import os
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -185,6 +188,7 @@ class _Episode:
 
     def __init__(self, chunk: EpisodeChunk, order: int, compressed: bool):
         self.episode_id = chunk.episode_id
+        self.edge_id = chunk.edge_id
         self.order = order
         self.steps = int(chunk.episode_steps)
         self.period, self.phase = int(chunk.period), int(chunk.phase)
@@ -319,6 +323,52 @@ class _Decoded:
         self.frames = buf[packed.offset:packed.offset + math.prod(packed.shape)].reshape(packed.shape)
 
 
+RECENT_S = 600.0               # an edge that added a chunk this recently counts in the equal share
+
+
+@dataclass(frozen=True)
+class EdgeShare:
+    """train.max_edge_share, resolved: no edge's episodes are more than `cap` of a batch in
+    expectation, or (`times` > 0) more than `times` x an equal share among the edges that added a
+    chunk in the last RECENT_S seconds. Below that cap sampling stays uniform over episodes (today's
+    proportional sampling: an edge with twice the episodes gets twice the rows); above it the
+    edge's episodes are drawn less often and the excess goes, proportionally, to the other edges
+    (water filling). A cap under 1 / (edges) is met as closely as it can be: equal shares."""
+    cap: float = 1.0
+    times: float = 0.0
+
+    @classmethod
+    def of(cls, cfg) -> "EdgeShare":
+        value = str(cfg.train.max_edge_share).strip().lower()
+        if value == "auto":
+            return cls(1.0, 2.0) if cfg.transport.secure else cls()
+        return cls(float(value))
+
+    def weights(self, edges: list[str], recent: int) -> np.ndarray | None:
+        """Per-episode probabilities for episodes of `edges` (one id per episode); None: uniform."""
+        cap = min(self.cap, self.times / max(1, recent)) if self.times > 0 else self.cap
+        if cap >= 1.0 or not edges:
+            return None
+        ids, inverse, counts = np.unique(np.asarray(edges, dtype=object).astype(str), return_inverse=True,
+                                         return_counts=True)
+        share = counts / counts.sum()
+        if share.max() <= cap + 1e-12:
+            return None
+        cap = max(cap, 1.0 / len(ids))
+        capped = np.zeros(len(ids), bool)
+        out = share.astype(np.float64)
+        for _ in range(len(ids)):                  # water filling: cap, hand the excess to the rest
+            over = (out > cap + 1e-12) & ~capped
+            if not over.any():
+                break
+            capped |= over
+            free = 1.0 - cap * capped.sum()
+            rest = share * ~capped
+            out = np.where(capped, cap, rest / rest.sum() * free if rest.sum() > 0 else 0.0)
+        per_episode = out[inverse] / counts[inverse]
+        return per_episode / per_episode.sum()
+
+
 class Replay:
     """Kept-frame replay. `Replay(source, cfg=None, capacity=None, compressed=None, memory=None)`:
     source is a ChunkStore (rebuilt from disk) or an iterable of EpisodeChunks. How much it holds
@@ -328,7 +378,9 @@ class Replay:
     from the first chunk's frames and actions, for `copies` replays sharing the machine."""
 
     def __init__(self, source=None, cfg=None, capacity=None, compressed: bool | None = None,
-                 memory: ReplayMemory | None = None, copies: int = 1):
+                 memory: ReplayMemory | None = None, copies: int = 1, edge_share: "EdgeShare | None" = None):
+        self.edge_share = edge_share or EdgeShare()
+        self._edge_seen: dict[str, float] = {}     # edge id -> when it last added a chunk (monotonic)
         self._auto_copies = 0                      # > 0: capacity "auto", resolved at the first chunk
         if memory is None and hasattr(cfg, "env") and capacity is None and compressed is None:
             memory = ReplayMemory.of(cfg, copies)          # a whole Config: logs the bound at start
@@ -349,6 +401,7 @@ class Replay:
         self._order = 0
         self._last_seq = -1
         self._held = dict.fromkeys(("episodes", "chunks", "steps", "policy_steps", "frames", "bytes"), 0)
+        self._longest = 0                          # contiguous steps of the longest episode held (to sample)
         self.counts = {"chunks_added": 0, "steps_added": 0, "policy_steps_added": 0,
                        "eval_skipped": 0, "duplicates": 0, "dropped_episodes": 0,
                        "dropped_chunks_late": 0}
@@ -394,6 +447,8 @@ class Replay:
                 self._episodes[chunk.episode_id] = ep
                 self._order += 1
             count = ep.add(chunk, packed)
+            self._edge_seen[ep.edge_id] = time.monotonic()
+            self._longest = max(self._longest, ep.available)
             policy_steps = count - int(chunk.first_step == 0)    # step 0 is the reset, no action
             self._count(+1, chunks=1, policy_steps=policy_steps, episodes=int(new),
                         **ep.held(count, len(chunk.kept_index), packed.nbytes if packed else 0))
@@ -461,6 +516,7 @@ class Replay:
                 log.info("replay: full (%s); dropping the oldest episodes from memory, the chunk store "
                          "keeps them", self.memory.describe())
             self.counts["dropped_episodes"] += 1
+            self._longest = max((e.available for e in self._episodes.values()), default=0)
 
     def _count(self, sign: int, **amounts: int) -> None:
         for key, value in amounts.items():
@@ -500,7 +556,7 @@ class Replay:
 
     def can_sample(self, length: int) -> bool:
         with self._lock:
-            return any(ep.available >= length for ep in self._episodes.values())
+            return self._longest >= length
 
     def sample(self, batch: int, length: int, rng: np.random.Generator,
                out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -516,13 +572,29 @@ class Replay:
                 longest = max((ep.available for ep in self._episodes.values()), default=0)
                 raise ValueError(f"no episode has {length} contiguous steps to sample "
                                  f"({len(self._episodes)} episodes, longest {longest})")
-            picks = rng.integers(0, len(eligible), size=batch)
+            weights = self.edge_share.weights([ep.edge_id for ep in eligible], self._recent_edges())
+            picks = rng.integers(0, len(eligible), size=batch) if weights is None else \
+                rng.choice(len(eligible), size=batch, p=weights)
             for b, p in enumerate(picks):
                 ep = eligible[int(p)]
                 start = int(rng.integers(ep.base, ep.end - length + 1))
                 if out is None:
                     out = ep.empty(length, (batch,))
                 ep.fill(start, length, {k: out[k][b] for k in BATCH_KEYS}, self._chunk_frames)
+        return out
+
+    def _recent_edges(self) -> int:
+        now = time.monotonic()
+        return sum(1 for t in self._edge_seen.values() if now - t <= RECENT_S)
+
+    def edge_shares(self) -> dict[str, float]:
+        """Each edge's expected share of a batch now (what sample draws from)."""
+        with self._lock:
+            edges = [ep.edge_id for ep in self._episodes.values() if ep.available >= 1]
+            weights = self.edge_share.weights(edges, self._recent_edges())
+        out: dict[str, float] = {}
+        for i, e in enumerate(edges):
+            out[e] = out.get(e, 0.0) + (1.0 / len(edges) if weights is None else float(weights[i]))
         return out
 
     def padded_episode(self, episode_id: str) -> dict[str, np.ndarray]:
@@ -546,6 +618,7 @@ class Replay:
 
     def counters(self) -> dict[str, int]:
         """Held now (episodes, chunks, steps, policy_steps, frames, bytes: compressed, the bytes
-        kept) and added in total."""
+        kept; longest: the contiguous steps of the longest episode, what can_sample compares) and
+        added in total."""
         with self._lock:
-            return {**self._held, **self.counts}
+            return {**self._held, **self.counts, "longest": self._longest}

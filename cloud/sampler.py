@@ -1,8 +1,10 @@
-"""Training batches prepared in the learner's own process (`--workers 0`, or cloud.batch_workers 0).
+"""Where the learner's batches come from: `batch_source` picks worker processes (batchworkers.py) or
+threads of the learner's own process (`LocalBatches`, with `--workers 0` or cloud.batch_workers 0).
 
-    source = LocalBatches(store, batch, length, depth, seed, memory=ReplayMemory.of(cfg))
+    source = batch_source(cfg, store, workers, seed)   # or LocalBatches(store, batch, length, depth, seed, memory=...)
     batch = source.get(timeout)        # None if none is ready yet
-    source.counters()                  # the replay's counters
+    source.counters()                  # the replay's counters, sample_s, workers, restarts
+    why = starving(source.counters(), cfg.train.length)   # why no batch came (the learner's log, progress line)
     source.close()
 
 The replay lives in this process: a feeder thread brings the chunks the store gained (written by
@@ -20,7 +22,10 @@ import time
 
 import numpy as np
 
-from .replay import Replay, ReplayMemory
+from selfdreamer.common.seams import BatchSource
+
+from .batchworkers import BatchWorkers
+from .replay import EdgeShare, Replay, ReplayMemory
 
 log = logging.getLogger(__name__)
 
@@ -28,10 +33,10 @@ log = logging.getLogger(__name__)
 class LocalBatches:
     def __init__(self, store, batch: int, length: int, depth: int, seed: int,
                  capacity: int | str | None = None, compressed: bool | None = None,
-                 memory: ReplayMemory | None = None):
+                 memory: ReplayMemory | None = None, edge_share: EdgeShare | None = None):
         self.store, self.batch, self.length = store, batch, length
         t0 = time.monotonic()
-        self.replay = Replay(store, capacity=capacity, compressed=compressed, memory=memory)
+        self.replay = Replay(store, capacity=capacity, compressed=compressed, memory=memory, edge_share=edge_share)
         log.info("replay rebuilt from the store: %s in %.1fs", self.replay.counters(), time.monotonic() - t0)
         self.rng = np.random.default_rng(seed)
         self._queue: queue.Queue = queue.Queue(max(1, depth))
@@ -76,13 +81,41 @@ class LocalBatches:
     def synced(self) -> bool:
         return True                        # the constructor rebuilt the replay from the store
 
-    def counters(self) -> dict[str, int]:
-        return self.replay.counters()
-
-    def stats(self) -> dict[str, float]:
-        return {"batch_workers": 0.0, "batch_worker_restarts": 0.0}
+    def counters(self) -> dict[str, float]:
+        return {**self.replay.counters(), "sample_s": self.sample_s, "workers": 0.0, "restarts": 0.0}
 
     def close(self) -> None:
         self._stop.set()
         for t in self._threads:
             t.join(2.0)
+
+
+def batch_source(cfg, store, workers: int, seed: int, copies: int = 1,
+                 stop: threading.Event | None = None) -> BatchSource:
+    """The batches of one learner rank: cloud.batch_workers processes (with workers > 0) or
+    threads of this process, sampling with `seed`; `copies` learner ranks on this machine share
+    its memory (train.replay_capacity auto). Waits until the replay holds the store (the restored
+    counters must be known before resuming)."""
+    args = (cfg.train.batch, cfg.train.length, cfg.cloud.prefetch, seed)
+    share = EdgeShare.of(cfg)                   # train.max_edge_share
+    if workers > 0 and cfg.cloud.batch_workers > 0:
+        source = BatchWorkers(cfg.cloud.batch_workers, store.root, *args,
+                              memory=ReplayMemory.of(cfg, copies=cfg.cloud.batch_workers * copies), edge_share=share)
+        end = time.monotonic() + 600
+        while not source.synced() and time.monotonic() < end and not (stop is not None and stop.is_set()):
+            time.sleep(0.05)
+        log.info("replay rebuilt from %s in %d batch worker(s): %s", store.root,
+                 cfg.cloud.batch_workers, source.counters())
+        return source
+    return LocalBatches(store, *args, memory=ReplayMemory.of(cfg, copies=copies), edge_share=share)
+
+
+def starving(counters: dict, length: int) -> tuple[str, str]:
+    """(kind, why) a batch source with these counters gave no batch of `length` steps: no episode
+    is long enough yet (a configuration to fix when it lasts), or the sampler is not done yet."""
+    if not counters.get("episodes", 0):
+        return "episodes", "waiting for data: no episode stored yet"
+    if counters.get("longest", 0) < length:
+        return "episodes", (f"no stored episode is as long as train.length {length} "
+                            f"(longest {int(counters.get('longest', 0))})")
+    return "sampler", "waiting for the sampler's next batch"

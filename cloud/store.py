@@ -297,6 +297,16 @@ class ChunkStore:
         if not self._episodes[entry.episode_id]:
             del self._episodes[entry.episode_id]
 
+    def try_refresh(self) -> bool:
+        """refresh(), with an OSError (EIO, a vanished folder) logged, at most every 30 s, instead of
+        raised: the index stays as it was, and the next call tries again."""
+        try:
+            self.refresh()
+        except OSError as exc:
+            self.errors.warning(("refresh", exc.errno), "chunk store %s: index not refreshed: %s", self.root, exc)
+            return False
+        return True
+
     def refresh(self, repair: bool = False) -> list[Entry]:
         """Rescan the directories; returns the entries this process did not know, in arrival order.
 
@@ -504,6 +514,11 @@ class FreeSpace:
                 return self._full
             self._checked = now
         return self._update(self._measure(), failed=False)
+
+    def counters(self) -> dict[str, float]:
+        """full (1.0 or 0.0, measured again when due), free_bytes (-1: unknown), min_free (the watermark)."""
+        full = self.full()
+        return {"full": float(full), "free_bytes": float(self.free_bytes), "min_free": float(self.min_free)}
 
     def note_full(self) -> None:
         with self._lock:

@@ -122,6 +122,14 @@ class _Worker:
         self.served = 0                   # results it sent (every generation)
 
 
+def join_or_terminate(proc, end: float) -> None:
+    """Wait for `proc` until the monotonic time `end`, then terminate it (the batch workers' close too)."""
+    proc.join(max(0.0, end - time.monotonic()))
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(1.0)
+
+
 class WorkerPool:
     def __init__(self, workers: int, store_root: str, rules: Rules, queue_size: int = 256, space=None):
         self.workers, self.store_root, self.rules, self.space = workers, store_root, rules, space
@@ -146,6 +154,12 @@ class WorkerPool:
             self._tasks = queue.Queue(queue_size)
             for i in range(THREADS_PER_WORKER):            # fsync latency overlaps across two threads
                 self._start_thread(self._local, f"ingest-{i}")
+
+    @classmethod
+    def of(cls, cfg, workers: int, store_root: str, space=None) -> "WorkerPool":
+        """The cloud's pool: its ingest rules and queue from the config."""
+        return cls(workers, store_root, Rules.of(cfg, cfg.transport.run_id), queue_size=cfg.cloud.ingest_queue,
+                   space=space)
 
     def _start_thread(self, fn, name: str) -> None:
         t = threading.Thread(target=fn, name=name, daemon=True)
@@ -290,11 +304,10 @@ class WorkerPool:
             return [{"pid": w.proc.pid, "alive": w.conn is not None, "held": len(w.held), "served": w.served}
                     for w in self._workers]
 
-    def stats(self) -> dict[str, float]:
+    def counters(self) -> dict[str, float]:
         queued = len(self._queue) if self.workers > 0 else self._tasks.qsize()
-        return {"workers": float(self.workers), "worker_processed": float(self.processed),
-                "worker_busy_s": self.busy_s, "worker_restarts": float(self.restarts),
-                "ingest_queue": float(queued)}
+        return {"workers": float(self.workers), "processed": float(self.processed), "busy_s": self.busy_s,
+                "restarts": float(self.restarts), "queued": float(queued)}
 
     def close(self, timeout: float = 3.0) -> None:
         self._stop.set()
@@ -305,10 +318,7 @@ class WorkerPool:
                 t.join(1.0)
             end = time.monotonic() + timeout
             for w in self._workers:
-                w.proc.join(max(0.0, end - time.monotonic()))
-                if w.proc.is_alive():
-                    w.proc.terminate()
-                    w.proc.join(1.0)
+                join_or_terminate(w.proc, end)
             return
         for t in self._threads:
             t.join(1.0)

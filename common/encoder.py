@@ -16,8 +16,8 @@ def preprocess_image(image: torch.Tensor) -> torch.Tensor:
         raise TypeError(f"image: expected uint8, got {image.dtype}")
     if image.ndim < 3 or image.shape[-1] != 3:
         raise ValueError(f"image: expected (..., H, W, 3), got shape {tuple(image.shape)}")
-    x = image.movedim(-1, -3)
-    return x.float() / 255.0 - 0.5
+    x = image.movedim(-1, -3).float()               # a new tensor: the in-place ops below are safe
+    return x.div_(255.0).sub_(0.5)
 
 
 def encoder_out_size(image_size: int, kernels: tuple[int, ...]) -> int:
@@ -38,7 +38,7 @@ class ConvEncoder(nn.Module):
     def __init__(self, depth: int = 48, kernels: tuple[int, ...] = (4, 4, 4, 4), act: str = "elu",
                  image_size: int = 64):
         super().__init__()
-        self.act = get_act(act)
+        self.act, self.act_ = get_act(act), get_act(act, inplace=True)
         chans = [3] + [depth * 2 ** i for i in range(len(kernels))]
         self.convs = nn.ModuleList(conv(chans[i], chans[i + 1], k, 2) for i, k in enumerate(kernels))
         # NHWC kernels and activations: ~30% faster oneDNN convolutions on CPU, preferred by cuDNN
@@ -51,6 +51,9 @@ class ConvEncoder(nn.Module):
         """image: float (..., 3, H, W), already preprocessed -> (..., out_dim)."""
         lead = image.shape[:-3]
         x = image.reshape(-1, *image.shape[-3:]).contiguous(memory_format=torch.channels_last)
+        # without autograd (the EMA target, the edge) the activation overwrites the fresh conv
+        # output: the same values, one large allocation less per layer
+        act = self.act if torch.is_grad_enabled() else self.act_
         for layer in self.convs:
-            x = self.act(layer(x))
+            x = act(layer(x))
         return x.reshape(*lead, self.out_dim)

@@ -32,7 +32,7 @@ class MLP(nn.Module):
         return y.squeeze(-1) if self.squeeze else y
 
 
-class Actor(nn.Module):
+class ActorHead(nn.Module):
     """Tanh-normal policy: mean = s * tanh(mu / s), std = softplus(raw + init_std) + min_std.
 
     Two separate output layers (mean and std) read the last hidden layer, as in the reference."""

@@ -18,10 +18,20 @@ ACTIVATIONS = {
 }
 
 
-def get_act(name: str):
+# the same functions overwriting their input: for fresh tensors that nothing differentiates through
+ACTIVATIONS_INPLACE = {
+    "elu": F.elu_,
+    "relu": F.relu_,
+    "tanh": torch.tanh_,
+    "silu": lambda x: F.silu(x, inplace=True),
+    "none": lambda x: x,
+}
+
+
+def get_act(name: str, inplace: bool = False):
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r} (known: {', '.join(ACTIVATIONS)})")
-    return ACTIVATIONS[name]
+    return (ACTIVATIONS_INPLACE if inplace else ACTIVATIONS)[name]
 
 
 def keras_init_(module: nn.Module) -> nn.Module:

@@ -3,11 +3,13 @@
     log = MetricsLogger(logdir)
     log.write({"env_step": 5000, "updates": 120, "eval_return": 31.5, "loss/kl": 1.2})
     log.write_failures                  # records metrics.jsonl did not get (a full disk, EIO)
+    log.counters()                      # {write_failures, tb_failures}
     log.close()
 
 Every record gets `time` (UNIX seconds). Numbers go to TensorBoard under their key at global step
 `record[step_key]` (default `env_step`); non-finite numbers are written as JSON null. The file is
-appended to, so a resumed run continues the same log. Used by the single-process loop and the cloud.
+appended to, so a resumed run continues the same log. Used by every learner loop (their rows:
+cloud/telemetry/schema.py).
 
 A full disk never stops the run and never tears a line: each record is one `os.write` of the whole
 line on an O_APPEND descriptor; a write that fails (OSError) is counted in `write_failures` and
@@ -260,6 +262,9 @@ class MetricsLogger:
             self._errors.forget()
             log.warning("metrics: writing to %s again (%d records were not written)", self.path,
                         self.write_failures)
+
+    def counters(self) -> dict[str, int]:
+        return {"write_failures": self.write_failures, "tb_failures": self.tb_failures}
 
     def flush(self) -> None:
         """Nothing to do: every record is written through when `write` returns."""

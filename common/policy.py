@@ -24,7 +24,7 @@ from torch import nn
 
 from .config.model import ModelConfig
 from .encoder import ConvEncoder, preprocess_image
-from .heads import Actor
+from .heads import ActorHead
 from .rssm import RSSM, State, map_state
 
 
@@ -50,8 +50,8 @@ class Policy(nn.Module):
         self.encoder = ConvEncoder(e.depth, tuple(e.kernels), e.act, e.image_size)
         self.rssm = RSSM(self.encoder.out_dim, self.action_dim, r.deter, r.hidden, r.stoch,
                          r.min_std, r.act, r.posterior)
-        self.actor = Actor(self.rssm.feat_dim, self.action_dim, a.layers, a.units, a.act,
-                           a.min_std, a.init_std, a.mean_scale, a.mode_samples)
+        self.actor = ActorHead(self.rssm.feat_dim, self.action_dim, a.layers, a.units, a.act,
+                               a.min_std, a.init_std, a.mean_scale, a.mode_samples)
 
     @property
     def device(self) -> torch.device:

@@ -18,7 +18,7 @@ import fcntl
 import json
 import os
 
-from .config.schema import ConfigError
+from .config.errors import ConfigError
 
 LOCK = "run.lock"
 

@@ -5,6 +5,9 @@ sections of the model config (less `actor.mode_samples`, a sampling budget, not 
 the action dimension, and the names and shapes of the exported parameters. A learner and an
 edge built from different configs get different fingerprints, and import refuses the weights
 with WeightsMismatch before touching a single parameter.
+
+The tensors travel as name -> numpy array dicts; a version written as its difference from another
+(PolicyDelta) is made, applied and checked by protocol/delta.py, on these dicts, without torch.
 """
 from __future__ import annotations
 
@@ -17,8 +20,6 @@ import numpy as np
 import torch
 
 from selfdreamer.protocol.messages import SCALE_SUFFIX, WEIGHT_DTYPES as DTYPES   # SCALE_SUFFIX: int8 scales
-from selfdreamer.protocol.delta import pack_nibbles
-from selfdreamer.protocol.messages import LOSSLESS_DTYPES, STEP_SUFFIX
 
 from .config.model import ModelConfig
 from .policy import Policy
@@ -131,66 +132,3 @@ def import_policy(policy: Policy, tensors: dict, fingerprint_: str) -> None:
     with torch.no_grad():
         for name, p in params.items():
             p.copy_(torch.from_numpy(np.array(arrays[name])).to(p.device, p.dtype))
-
-
-# ---------------------------------------------------------------- deltas (protocol/delta.py applies them)
-def lossless_delta(base: dict, target: dict) -> dict[str, np.ndarray]:
-    """name -> (target bits - base bits) mod 2**16 (float16) or 2**32 (float32): PolicyDelta's exact
-    entries. Both dicts hold the same names, shapes and float dtype."""
-    out = {}
-    for name, b in base.items():
-        t = target[name]
-        assert t.shape == b.shape and t.dtype == b.dtype, (name, t.shape, t.dtype, b.shape, b.dtype)
-        bits = LOSSLESS_DTYPES[b.dtype.name]
-        out[name] = np.asarray(np.array(t, order="C").view(bits) - np.array(b, order="C").view(bits))  # wraps
-    return out
-
-
-def quantized_delta(base: dict, target: dict, tol: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """(entries, result): tensors of 2+ dims move from `base` (what the edge holds, float16/32)
-    towards `target` (the learner's float32 values) in steps of 2 x tol x rms(target tensor) (sent
-    as 4-bit, int8 or int16 step counts, the narrowest that fits), so that
-
-        |result - target| <= tol x rms(target tensor) + one ulp of the result (its dtype, at |result|)
-
-    for every element; tensors of 0 or 1 dims (biases, norm gains) and any tensor whose steps would
-    not fit int16 get the exact bit-pattern difference to target rounded to the base dtype.
-    Error feedback: the next delta starts from `result`, so the error never accumulates.
-    `result` is exactly what protocol/delta.apply_delta rebuilds from these entries."""
-    entries, result = {}, {}
-    for name, b in base.items():
-        w = np.asarray(target[name], np.float32)
-        assert w.shape == b.shape, (name, w.shape, b.shape)
-        dtype = b.dtype
-        rms = float(np.sqrt(np.mean(np.square(w, dtype=np.float64)))) if w.size else 0.0
-        step = np.float32(2.0 * tol * rms)
-        if w.ndim >= 2 and step > 0 and np.isfinite(step):
-            q = np.rint((w - b.astype(np.float32)) / step)
-            peak = float(np.abs(q).max()) if q.size else 0.0
-            if peak <= np.iinfo(np.int16).max:
-                q = q.astype(np.int8 if peak <= np.iinfo(np.int8).max else np.int16)
-                r = np.asarray(b.astype(np.float32) + q.astype(np.float32) * step).astype(dtype)
-                bound = tol * rms + np.spacing(np.abs(r)).astype(np.float32)
-                if np.isfinite(r).all() and (np.abs(r.astype(np.float32) - w) <= bound).all():
-                    # |q| <= 7: two per byte (zstd spends >= 1 bit a byte: 11% fewer bytes 10 updates apart)
-                    entries[name] = pack_nibbles(q) if peak <= 7 else q
-                    entries[name + STEP_SUFFIX], result[name] = np.array(step), r
-                    continue
-        exact = w.astype(dtype)
-        entries.update(lossless_delta({name: b}, {name: exact}))
-        result[name] = exact
-    return entries, result
-
-
-def delta_error(result: dict, target: dict, tol: float) -> float:
-    """max over every element of |result - target| / (tol x rms(target tensor) + ulp of the result):
-    <= 1 when the edge's copy is within quantized_delta's bound (exact tensors count their rounding)."""
-    worst = 0.0
-    for name, r in result.items():
-        r, w = np.asarray(r), np.asarray(target[name], np.float32)
-        if not w.size:
-            continue
-        rms = float(np.sqrt(np.mean(np.square(w, dtype=np.float64))))
-        bound = tol * rms + np.spacing(np.abs(r)).astype(np.float32)
-        worst = max(worst, float((np.abs(r.astype(np.float32) - w) / bound).max()))
-    return worst

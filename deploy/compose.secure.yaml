@@ -25,6 +25,7 @@ x-selfdreamer:                    # read by selfdreamer-launch only (Docker igno
     SD_BIND_HOST: 127.0.0.1
     SD_OUTBOX: /logdir/outbox
     SD_EDGES: 2                   # edge-1 and edge-2 locally; one replica (SD_EDGE_ID) in Docker
+    SD_EDGE_MOUNT: ""             # secure: locally replica i reads DIR/edges/edge-i (in Docker: only SD_EDGE_ID's)
 
 x-stack: &stack
   image: selfdreamer:latest
@@ -36,12 +37,14 @@ x-stack: &stack
     PYTHONUNBUFFERED: "1"
   volumes:
     - ${SD_LOGDIR:-../runs/compose}:/logdir
-    - ${SD_SECURE:?set SD_SECURE to a folder made by selfdreamer-secure init}:/secure:ro   # secure
   init: true
 
 services:
   cloud:
     <<: *stack
+    volumes:                      # secure: each service sees its own identity folder only (not ca.key)
+      - ${SD_LOGDIR:-../runs/compose}:/logdir
+      - ${SD_SECURE:?set SD_SECURE to a folder made by selfdreamer-secure init}/cloud:/secure/cloud:ro
     command:
       - selfdreamer-cloud
       - --preset
@@ -84,7 +87,7 @@ services:
     <<: *stack
     volumes:
       - ${SD_LOGDIR:-../runs/compose}:/logdir
-      - ${SD_SECURE:?set SD_SECURE to a folder made by selfdreamer-secure init}:/secure:ro   # secure
+      - ${SD_SECURE:?set SD_SECURE to a folder made by selfdreamer-secure init}/edges${SD_EDGE_MOUNT-/${SD_EDGE_ID:-edge-1}}:/secure/edges${SD_EDGE_MOUNT-/${SD_EDGE_ID:-edge-1}}:ro   # secure
       - outbox:/outbox
     command:
       - selfdreamer-edge
@@ -109,6 +112,8 @@ services:
       - ${SD_OUTBOX:-/outbox}/${SD_INSTANCE:-${SD_EDGE_ID:-edge-1}}
       - --set
       - edge.max_cloud_lag=${SD_MAX_CLOUD_LAG:-50}
+      - --set                     # yield the cores to a learner on the same machine (deploy/compose.yaml)
+      - edge.nice=${SD_EDGE_NICE:-10}
     deploy:
       replicas: ${SD_EDGES:-1}
     depends_on:
@@ -119,6 +124,9 @@ services:
 
   dashboard:
     <<: *stack
+    volumes:
+      - ${SD_LOGDIR:-../runs/compose}:/logdir
+      - ${SD_SECURE:?set SD_SECURE to a folder made by selfdreamer-secure init}/dashboard:/secure/dashboard:ro   # secure
     command:
       - python
       - -m

@@ -10,7 +10,7 @@
 # dreamer | tpc), SD_DEVICE (cpu | cuda), SD_CONFIG (a YAML config file for cloud and edges; a path
 # under /logdir is the same file in both worlds), SD_PRESET, SD_TASK, SD_MASK_PERIOD, SD_WORKERS
 # (ingest workers: 2 in Docker; the launcher's default follows the machine's cores), SD_LEARNERS
-# (data-parallel learner ranks, 1).
+# (data-parallel learner ranks, 1), SD_EDGE_NICE (the edges' CPU priority below the learner's, 10).
 #
 # Edges: the launcher names replica i edge-i with seed i and outbox <logdir>/outbox/edge-i. Docker
 # gives replicas no index; the image's entrypoint gives them the same names, seeds and outboxes,
@@ -112,6 +112,8 @@ services:
       - --set                     # pause between episodes while the learner owes more updates than
       - edge.max_cloud_lag=${SD_MAX_CLOUD_LAG:-50}   # this: a CPU learner then still trains at the
                                   # train ratio on data from recent policies (0 = never pause)
+      - --set                     # a lower CPU priority than the learner's: on one machine the edges,
+      - edge.nice=${SD_EDGE_NICE:-10}   # which outrun a CPU learner anyway, yield the cores to it
     deploy:
       replicas: ${SD_EDGES:-2}
     depends_on:

@@ -8,7 +8,7 @@ the line also works for a run that reports only some of them (the single-process
 """
 from __future__ import annotations
 
-from selfdreamer.common.units import human, human_bytes  # noqa: F401  (re-exported)
+from selfdreamer.common.units import human, human_bytes
 
 
 def clock(seconds: float) -> str:

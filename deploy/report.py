@@ -6,10 +6,11 @@
 Reads what the run left in its logdir:
 - `stats.jsonl`: every EdgeStats / CloudStats message the launcher received (one JSON object per
   line with `kind` "edge" or "cloud"), for the per-edge bandwidth, policy versions and losses;
-- `metrics.jsonl` files below the logdir (the cloud's, common/metrics.py; or the single-process
-  loop's): `train_return` at `env_step` in its stats records, `eval_return` +- `eval_return_std` at
-  `eval_env_step` in its eval records, and the cloud's counters (policy version, updates, bytes
-  stored, downlink, `loss/*`) against time.
+- `metrics.jsonl` files below the logdir (the cloud's or selfdreamer-train's: one schema,
+  cloud/telemetry/schema.py; not those of the other learner ranks under `ranks/`): `train_return`
+  at `env_step` in the kind "stats" rows, `eval_return` +- `eval_return_std` at `eval_env_step` in
+  the kind "eval" rows, and the counters (policy version, updates, bytes stored, downlink,
+  `loss/*`) against time.
 Either may be missing. A cloud-only logdir (the edges ran elsewhere: no stats.jsonl) gets its curves
 from metrics.jsonl alone; only the savings factor needs the edges' raw byte counts. The report says
 what it had. The launcher writes it at shutdown. Only the named return fields are drawn as returns
@@ -56,7 +57,8 @@ def load(logdir: Path) -> dict:
             edges[rec["edge_id"]].append(rec)
         elif rec.get("kind") == "cloud":
             cloud.append(rec)
-    metrics_files = sorted(p for p in logdir.rglob("metrics.jsonl") if p.is_file())
+    metrics_files = sorted(p for p in logdir.rglob("metrics.jsonl")       # ranks/<r>/: rank r's own rows
+                           if p.is_file() and "ranks" not in p.relative_to(logdir).parts[:-1])
     metrics = sorted((r for p in metrics_files for r in read_jsonl(p) if isinstance(r, dict)),
                      key=lambda r: r["time"] if _num(r.get("time")) else 0.0)
     times = [r["time"] for r in stats + metrics if _num(r.get("time"))]
@@ -69,14 +71,12 @@ def _num(v) -> bool:
 
 
 def _is_eval(rec: dict) -> bool:
-    return rec.get("kind") == "eval" or (rec.get("kind") is None and _num(rec.get("eval_return")))
+    return rec.get("kind") == "eval"
 
 
 def stats_records(data: dict) -> list[dict]:
-    """The metrics.jsonl records of the learner's counters: the cloud's kind "stats", or the
-    single-process loop's progress records (no kind, no summary)."""
-    return [r for r in data["metrics"] if _num(r.get("time")) and not _is_eval(r)
-            and (r.get("kind") == "stats" or (r.get("kind") is None and "summary" not in r))]
+    """The metrics.jsonl rows of the learner's counters (kind "stats")."""
+    return [r for r in data["metrics"] if _num(r.get("time")) and r.get("kind") == "stats"]
 
 
 def _returns(data: dict) -> tuple[dict, list, list, list]:
@@ -101,11 +101,11 @@ def _returns(data: dict) -> tuple[dict, list, list, list]:
     cloud_train, cloud_eval = [], {}
     for rec in data["metrics"]:
         if _is_eval(rec):
-            step = rec.get("eval_env_step", rec.get("env_step"))
+            step = rec.get("eval_env_step")
             if _num(step) and _num(rec.get("eval_return")):
                 std = rec.get("eval_return_std")
                 cloud_eval[step] = (step, rec["eval_return"], std if _num(std) else 0.0)
-        elif _num(rec.get("env_step")) and _num(rec.get("train_return")):
+        elif rec.get("kind") == "stats" and _num(rec.get("env_step")) and _num(rec.get("train_return")):
             cloud_train.append((rec["env_step"], rec["train_return"]))
     return train, eval_pts, sorted(cloud_train), sorted(cloud_eval.values())
 
@@ -115,7 +115,7 @@ def full_eval_curve(metrics) -> list:
     out = {}
     for rec in metrics:
         if _is_eval(rec) and _num(rec.get("eval_return_full")):
-            step = rec.get("eval_env_step", rec.get("env_step"))
+            step = rec.get("eval_env_step")
             std = rec.get("eval_return_full_std")
             if _num(step):
                 out[step] = (step, rec["eval_return_full"], std if _num(std) else 0.0)

@@ -10,6 +10,10 @@ SIGTERM/SIGINT close the session cleanly.
 `--secure DIR/cloud` (from `selfdreamer-secure init`): mTLS with the cloud's certificate and the
 access control generated from the identities in DIR/cloud (default deny, protocol/acl.py); every
 endpoint must be tls/ or quic/. The cloud then joins with `--connect tls/HOST:7447 --secure DIR/cloud`.
+The router reads only ca.pem, cert.pem, key.pem, edges/, readers/ and revoked.json there, never the
+weights keys: copy DIR/cloud to the router's machine without weights-signing.pem. A change of
+revoked.json, edges/ or readers/ is applied within a few seconds (the router reopens; its clients
+reconnect), no restart needed (common/admission.py).
 """
 from __future__ import annotations
 
@@ -62,19 +66,23 @@ def main(argv=None) -> int:
 
 
 def secure_settings(folder: str, endpoints: list[str], tls_given: list[str]) -> dict:
-    """SessionSpec settings of --secure: the cloud identity's mTLS and the generated access control."""
-    import json
+    """SessionSpec settings of --secure: the cloud identity's mTLS and the generated access control,
+    re-read when the folder changes. The weights keys are neither read nor needed."""
+    from selfdreamer.common.admission import AdmissionWatch, access_control_json
     from selfdreamer.common.config.net import check_secure_endpoints, identity_kwargs
     from selfdreamer.common.identity import load_identity
-    from selfdreamer.protocol.acl import access_control
     if tls_given:
         raise ValueError(f"--secure replaces the --tls-* options; remove --{tls_given[0].replace('_', '-')}")
-    ident = load_identity(folder)
+    ident = load_identity(folder, signing=False)
     if ident.role != "cloud":
         raise ValueError(f"--secure: {folder} holds the {ident.role} identity {ident.name!r}; "
                          "the router needs DIR/cloud")
     check_secure_endpoints("--listen/--connect", endpoints)
-    return {**identity_kwargs(ident), "access_control": json.dumps(access_control(ident.edges, ident.readers))}
+    acl = access_control_json(ident)
+    logging.info("access control: default deny; edges %s; readers %s", ", ".join(ident.edges) or "none",
+                 ", ".join(ident.readers) or "none")
+    return {**identity_kwargs(ident), "access_control": acl,
+            "access_control_reload": AdmissionWatch(ident.folder, acl, ident.common_name)}
 
 
 if __name__ == "__main__":

@@ -21,7 +21,9 @@ on an edge. So this is the reference against which the distributed system is che
 The logdir holds config.yaml (written at the start; a later start with the same logdir resumes:
 the saved config is used, the replay is rebuilt from store/, the learner, counters and RNG come
 from checkpoint.pt, in the cloud's layout: cloud/checkpoint.py), metrics.jsonl, tb/ (TensorBoard)
-and store/. An interrupted episode is lost, as an edge's unsent episode would be; env_step counts
+and store/. metrics.jsonl has the cloud's schema (cloud/telemetry/schema.py): a kind "stats" row
+every train.log_every env steps with the learner, episode, store and timing fields, a kind "eval"
+row per evaluation, and a kind "summary" row at the end. An interrupted episode is lost, as an edge's unsent episode would be; env_step counts
 only what the store holds. The episodes stored after the last checkpoint are kept but the updates
 made on them are not, so a resumed run first makes the updates its stored policy steps are due
 (Trainer.catch_up), and its train ratio does not depend on where it was stopped.
@@ -29,9 +31,7 @@ made on them are not, so a resumed run first makes the updates its stored policy
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
-import math
 import os
 import sys
 import threading
@@ -41,24 +41,25 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from selfdreamer.cloud.agent import Learner
+from selfdreamer.cloud.learn import Learner
 from selfdreamer.cloud.checkpoint import load_run, rng_state, save_run, set_rng_state
-from selfdreamer.cloud.evaluation import full_record
 from selfdreamer.cloud.ingest import Rules, check_chunk
 from selfdreamer.cloud.replay import Replay
+from selfdreamer.cloud.ranks import single_counters
 from selfdreamer.cloud.store import ChunkStore
+from selfdreamer.cloud.telemetry.recorder import LearnerMeter, Recorder
+from selfdreamer.cloud.telemetry.schema import eval_row, summary_row
 from selfdreamer.common.config import Config, load_config  # noqa: F401  (load_config: tests read saved configs)
-from selfdreamer.common.metrics import MetricsLogger
 from selfdreamer.common.runlock import RunLock
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
-from selfdreamer.edge.envs import make_env
+from selfdreamer.edge.env_factory import make_env
 from selfdreamer.edge.episode import EpisodeMeta
 from selfdreamer.edge.process import eval_seed
 from selfdreamer.protocol import EpisodeChunk, decode
 
-from selfdreamer.common.config import ConfigError, check_device, cli  # noqa: E402
-from selfdreamer.common.config.resume import Command, open_run  # noqa: E402
-from selfdreamer.common.config.tasks import task_kind  # noqa: E402
+from selfdreamer.common.config import ConfigError, check_device, cli
+from selfdreamer.common.config.resume import Command, open_run
+from selfdreamer.common.config.tasks import task_kind
 
 log = logging.getLogger("selfdreamer.train")
 
@@ -84,9 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def flag_values(args) -> dict:
-    return {"env.task": args.task, "env.mask_period": args.mask_period, "train.steps": args.steps,
-            "train.seed": args.seed, "agent.algo": args.algo, "train.device": args.device,
-            "transport.run_id": args.run_id}
+    return cli.flag_values(args, cli.TRAIN_FLAGS)
 
 
 def prepare_logdir(logdir: str, cfg: Config, overrides: list[str] = (), command=None,
@@ -176,14 +175,16 @@ class Trainer:
             torch.set_num_threads(t.threads)
         self.store = ChunkStore(os.path.join(logdir, "store"))
         self.replay = Replay(self.store, cfg)          # rebuilt from disk on resume
-        self.metrics = MetricsLogger(logdir)
+        self.recorder = Recorder.of(cfg, logdir)
+        self.meter = LearnerMeter()                   # update time and diagnostics, for the stats rows
+        self.sample_s = 0.0                           # seconds building batches
         self.rng = np.random.default_rng(t.seed)      # replay sampling
         torch.manual_seed(t.seed)                      # the acting policy's samples (global RNG)
         # A restarted run must not replay the same env episodes (nor random actions): seed by
         # the episodes already stored.
         train_episodes = self.replay.counters()["episodes"] + self.replay.counters()["dropped_episodes"]
         env_seed, actor_seed = np.random.SeedSequence([t.seed, train_episodes]).generate_state(2)
-        self.env = make_env(cfg.env, seed=int(env_seed))          # DMC or Gymnasium (edge/envs.py)
+        self.env = make_env(cfg.env, seed=int(env_seed))          # DMC or Gymnasium (edge/env_factory.py)
         if (self.env.max_steps + 1) < t.length:
             raise ValueError(f"train.length {t.length} exceeds an episode's {self.env.max_steps + 1} steps "
                              f"(env.time_limit {cfg.env.time_limit} / action_repeat {cfg.env.action_repeat})")
@@ -201,12 +202,15 @@ class Trainer:
         self.pretrain_done = 0               # pretrain updates done (a crash may interrupt them)
         self.last_eval: float | None = None
         self.last_eval_step: int | None = None
-        self._window = _Window(env_step=self.env_step)
+        self.eval_request = 0                # evaluations done (an eval row's eval_request)
+        self._episodes = {"returns": [], "versions": []}     # finished since the last stats row
+        self._logged_step = self.env_step    # env_step of the last stats row
         self.timing = defaultdict(float)     # seconds in env, update, eval, ingest
         self.resumed_from: dict | None = None
         loaded = load_run(logdir, map_location=self.learner.device)
         if loaded is not None:
             self._restore(*loaded)
+        self.recorder.begin(self.replay.counters()["policy_steps_added"], self.learner.updates)
 
     # ------------------------------------------------------------------ persistence
     def _restore(self, state: dict, meta: dict) -> None:
@@ -221,6 +225,7 @@ class Trainer:
         self.next_checkpoint = self.learner.updates + self.cfg.train.checkpoint_every
         self.pretrain_done = int(meta.get("pretrain_done", self.cfg.train.pretrain))
         self.last_eval, self.last_eval_step = meta.get("last_eval"), meta.get("last_eval_step")
+        self.eval_request = int(meta.get("eval_request", 0))
         self.resumed_from = meta
         self._say(f"resumed at env_step {self.env_step} (checkpoint at {meta['env_steps']}), "
                   f"updates {self.learner.updates}, {self.replay.counters()['episodes']} episodes in replay")
@@ -232,7 +237,8 @@ class Trainer:
                 "policy_steps": stored, "env_steps": stored * self.cfg.env.action_repeat,
                 "next_eval": self.next_eval, "run_id": RUN_ID, "time": time.time(),
                 "pretrain_done": self.pretrain_done, "last_eval": self.last_eval,
-                "last_eval_step": self.last_eval_step, "replay": self.replay.counters(),
+                "last_eval_step": self.last_eval_step, "eval_request": self.eval_request,
+                "replay": self.replay.counters(),
                 "policy_steps_trained": self.policy_steps}   # with the running episode's: catch_up()
         save_run(self.logdir, {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta,
                  keep=self.cfg.cloud.keep_checkpoints)
@@ -245,9 +251,9 @@ class Trainer:
         for _ in range(count):
             start = time.perf_counter()
             batch = self.replay.sample(t.batch, t.length, self.rng)
-            self._window.add_losses(self.learner.update(batch))
+            self.sample_s += time.perf_counter() - start
+            self.meter.update(self.learner, batch)
             self.timing["update"] += time.perf_counter() - start
-            self._window.updates += 1
             if self.learner.updates >= self.next_checkpoint:
                 self.save()
 
@@ -295,7 +301,8 @@ class Trainer:
         ingest = self.sink.seconds - ingest_before
         self.timing["ingest"] += ingest
         self.timing["env"] += time.perf_counter() - start - (self._inner_s() - before) - ingest
-        self._window.returns.append(result.ret)
+        self._episodes["returns"].append(result.ret)
+        self._episodes["versions"].append(result.policy_version)
         self.log_train()
         return result
 
@@ -312,10 +319,12 @@ class Trainer:
         every = self.cfg.train.eval_every
         while self.next_eval <= self.env_step:         # the next point on the eval grid
             self.next_eval += every
-        self.metrics.write({"env_step": self.env_step, "updates": self.learner.updates,
-                            "eval_return": self.last_eval, "eval_return_std": float(np.std(returns)),
-                            "eval_returns": returns, "eval_episodes": len(returns),
-                            **(full_record(full) if self.cfg.train.eval_full else {})})
+        self.eval_request += 1
+        self.recorder.write(eval_row({"request": self.eval_request, "env_step": self.env_step,
+                                      "versions": [self.learner.updates], "returns": returns,
+                                      "asked": self.cfg.train.eval_eps,
+                                      "full": full if self.cfg.train.eval_full else None},
+                                     env_step=self.env_step, updates=self.learner.updates))
         self._say(f"eval at env_step {self.env_step}: return {self.last_eval:.1f} "
                   f"({', '.join(f'{r:.0f}' for r in returns)})"
                   + (f"; every frame kept: {np.mean(full):.1f}" if full else ""))
@@ -346,30 +355,27 @@ class Trainer:
                    "overall_env_steps_per_s": (self.env_step - start_step) / wall,
                    "last_eval": self.last_eval, "timing_s": dict(self.timing),
                    "replay": self.replay.counters(), "store": self.store.counters()}
-        self.metrics.write({"summary": summary, "env_step": self.env_step})
+        self.recorder.write(summary_row(summary, self.env_step, self.learner.updates))
         return summary
 
     # ------------------------------------------------------------------ logging
     def log_train(self, force: bool = False) -> None:
-        w, now = self._window, time.perf_counter()
-        if self.env_step < self.next_log and not (force and self.env_step > w.env_step):
+        if self.env_step < self.next_log and not (force and self.env_step > self._logged_step):
             return
         self.next_log = self.env_step + self.cfg.train.log_every
-        dt = max(now - w.start, 1e-9)
-        record = {"env_step": self.env_step, "updates": self.learner.updates,
-                  "policy_steps": self.policy_steps,
-                  "fps": (self.env_step - w.env_step) / dt, "updates_per_s": w.updates / dt}
-        if w.returns:
-            record["train_return"] = float(np.mean(w.returns))
-            record["train_episodes"] = len(w.returns)
-        record.update({f"loss/{k}": v for k, v in w.mean_losses().items()})
-        record.update({f"replay/{k}": v for k, v in self.replay.counters().items()})
-        record.update({f"time/{k}": v for k, v in self.timing.items()})
-        self.metrics.write(record)
+        self._logged_step = self.env_step
+        episodes, self._episodes = self._episodes, {"returns": [], "versions": []}
+        parts = {"learner": self.meter.counters(self.learner.updates),
+                 "replay": {**self.replay.counters(), "sample_s": self.sample_s, "workers": 0.0, "restarts": 0.0},
+                 "group": single_counters(), "episodes": episodes, "store": self.store.counters(),
+                 "checkpoints": {"failures": 0.0, "seconds": self.timing["checkpoint"]},
+                 "timing": {k: self.timing[k] for k in ("env", "eval", "ingest")}}
+        record = self.recorder.row(parts, self.meter.take_losses())
+        self.recorder.write(record)
         self._say(f"env_step {self.env_step:>8}/{self.cfg.train.steps} | updates {self.learner.updates:>6} | "
                   f"train {_fmt(record.get('train_return'))} | eval {_fmt(self.last_eval)} | "
-                  f"{record['fps']:.0f} env steps/s | {record['updates_per_s']:.2f} updates/s", progress=True)
-        self._window = _Window(env_step=self.env_step)
+                  f"{record['env_steps_per_s']:.0f} env steps/s | {record['updates_per_s']:.2f} updates/s",
+                  progress=True)
 
     def _say(self, text: str, progress: bool = False) -> None:
         if self.echo:
@@ -379,27 +385,7 @@ class Trainer:
 
     def close(self) -> None:
         self.env.close()
-        self.metrics.close()
-
-
-@dataclasses.dataclass
-class _Window:
-    """What happened since the last log line."""
-    env_step: int = 0
-    start: float = dataclasses.field(default_factory=time.perf_counter)
-    updates: int = 0
-    returns: list = dataclasses.field(default_factory=list)
-    sums: dict = dataclasses.field(default_factory=lambda: defaultdict(float))
-    counts: dict = dataclasses.field(default_factory=lambda: defaultdict(int))
-
-    def add_losses(self, losses: dict) -> None:
-        for k, v in losses.items():
-            if k != "updates" and math.isfinite(v):
-                self.sums[k] += v
-                self.counts[k] += 1
-
-    def mean_losses(self) -> dict:
-        return {k: self.sums[k] / self.counts[k] for k in self.sums}
+        self.recorder.close()
 
 
 def _fmt(value) -> str:

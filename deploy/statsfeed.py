@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from pathlib import Path
 
 from selfdreamer.protocol import CloudStats, EdgeStats, ProtocolError, decode, keys
@@ -32,7 +33,7 @@ def secure_kwargs(folder: str, endpoint: str) -> dict:
     from selfdreamer.common.config.net import check_secure_endpoints, identity_kwargs
     from selfdreamer.common.identity import load_identity
     check_secure_endpoints("--connect", [endpoint])
-    return identity_kwargs(load_identity(folder))
+    return identity_kwargs(load_identity(folder, signing=False))   # an observer never needs the weights keys
 
 
 class StatsFeed:
@@ -42,6 +43,7 @@ class StatsFeed:
         self._tls = secure_kwargs(secure, endpoint)      # checked now: a bad folder fails at start
         self.record = Path(record) if record else None
         self.bad = 0
+        self._last_warn = 0.0
         self.error: str | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._main, name=f"statsfeed-{name}", daemon=True)
@@ -81,14 +83,35 @@ class StatsFeed:
             return decode(payload, expect=kind)
         except ProtocolError as exc:
             self.bad += 1
-            log.warning("dropped a bad %s: %s", kind.__name__, exc)
+            self._warn(f"dropped a bad {kind.__name__}: {exc}")
             return None
 
     def _on_edge(self, message) -> None:
+        """An edge's statistics count only on that edge's own key: the id comes from the key (which
+        a secure router grants to that edge's certificate alone), and a payload naming another
+        edge, or another run, is dropped and counted, as the cloud does."""
         msg = self._decode(message.payload, EdgeStats)
-        if msg is not None:
-            self.state.on_edge(msg)
-            self._write("edge", msg)
+        if msg is None:
+            return
+        try:
+            who = keys.who_of(self.run, message.key)
+        except ProtocolError as exc:
+            who, why = None, str(exc)
+        else:
+            why = (f"EdgeStats.edge_id {msg.edge_id!r} of run {msg.run_id!r} on the key of {who!r}"
+                   if msg.edge_id != who or msg.run_id != self.run else "")
+        if who is None or why:
+            self.bad += 1
+            self._warn(f"dropped EdgeStats on {message.key}: {why}")
+            return
+        self.state.on_edge(msg)
+        self._write("edge", msg)
+
+    def _warn(self, text: str) -> None:
+        now = time.monotonic()            # a flood of bad messages must not flood the log
+        if now - self._last_warn >= 1.0:
+            self._last_warn = now
+            log.warning("%s (%d bad messages so far)", text, self.bad)
 
     def _on_cloud(self, message) -> None:
         msg = self._decode(message.payload, CloudStats)

@@ -16,7 +16,9 @@ What it does, with the compose semantics it follows:
 - shutdown (Ctrl-C, SIGTERM, a failure): reverse dependency order, each level in parallel: the
   service's `stop_signal` to the process, `stop_grace_period` to exit, then SIGKILL. Like a container,
   a replica is a process group: when its main process has exited, what is left of its group (and any
-  descendant that left the group, found with psutil) is killed. A second Ctrl-C kills at once.
+  descendant that left the group, found with psutil) is killed. A second Ctrl-C kills at once;
+  a signal within REPEAT_S of the first is the same request, not a second one (`timeout -s INT`
+  signals the launcher and then its whole process group, so the launcher hears it twice).
 - children die with the launcher: each runs in its own session (the terminal's Ctrl-C reaches only
   the launcher, which then stops them in order) and with PR_SET_PDEATHSIG, so even a SIGKILLed
   launcher takes them along. The flag is set by a tiny exec wrapper rather than `preexec_fn`, which
@@ -52,6 +54,10 @@ _PDEATHSIG = ("import ctypes,os,signal,sys\n"
               "except (AttributeError, OSError): pass\n"                  # not Linux: no prctl"
               "os.getppid() == int(sys.argv[1]) or os._exit(111)\n"      # launcher already gone
               "os.execvpe(sys.argv[2], sys.argv[2:], os.environ)\n")
+# A signal this soon after the first is the same stop request: `timeout -s INT` sends it to the
+# launcher and then to the launcher's process group, and a loaded machine may run the launcher's
+# handler in between. A person's second Ctrl-C, to kill at once, comes later than this.
+REPEAT_S = 1.0
 
 
 @dataclass
@@ -113,7 +119,8 @@ class Supervisor:
         self.phase = "starting"           # starting | running | stopping | stopped
         self.stop_reason = ""
         self.failure: str | None = None
-        self.signals = 0
+        self.signals = 0                  # stop requests by signal (repeats within REPEAT_S not counted)
+        self._first_signal = 0.0
         self.t0 = time.time()
         self.milestones: dict[str, float] = {}
         self.extra_state: dict = {}
@@ -131,8 +138,12 @@ class Supervisor:
             signal.signal(sig, self._on_signal)
 
     def _on_signal(self, signum, _frame) -> None:
+        now = time.monotonic()
+        if self.signals and now - self._first_signal < REPEAT_S:
+            return                                   # the same request, delivered twice
         self.signals += 1
         if self.signals == 1:
+            self._first_signal = now
             self.request_stop(f"received {signal.Signals(signum).name}")
 
     def request_stop(self, reason: str) -> None:
@@ -303,7 +314,7 @@ class Supervisor:
         env = self.project.local_process(r.service.name, r.index)[1]
         try:
             done = subprocess.run(argv, env=env, stdin=subprocess.DEVNULL, capture_output=True,
-                                  timeout=hc.timeout_s)
+                                  timeout=hc.timeout_s, start_new_session=True)   # group signals: ours only
             ok, out = done.returncode == 0, (done.stdout + done.stderr).decode("utf-8", "replace")
         except subprocess.TimeoutExpired:
             ok, out = False, f"healthcheck timed out after {hc.timeout_s:g}s"

@@ -66,6 +66,6 @@ class BandwidthCounters:
         self.masked += ep.masked
         self.wire += ep.wire
 
-    def as_counters(self) -> dict[str, float]:
+    def counters(self) -> dict[str, float]:
         return {"raw_bytes": float(self.raw), "masked_bytes": float(self.masked),
                 "wire_bytes": float(self.wire), "kept_frames": float(self.kept)}

@@ -6,10 +6,10 @@
     result = actor.run_episode(stop, on_step=train)  # train(step) after every policy step
     result = yield from actor.episode(stop)          # the same, yielding every Step (reset first)
 
-`weights` is anything with `current() -> (policy, version)` (a WeightsReceiver on an edge; the
-learner's own policy in the single-process loop, deploy/single.py), `outbox` anything with
+`weights` is a WeightsSource, `current() -> (policy, version)` (a WeightsReceiver on an edge; the
+learner's own policy in the single-process loop, deploy/single.py), `outbox` a ChunkSink,
 `put(data, name)` and `wait_for_room(size, stop) -> bool` (the durable Outbox on an edge; a sink
-into the replay in the single-process loop), or None to upload nothing.
+into the replay in the single-process loop), or None to upload nothing (common/seams.py).
 
 Until the first weights arrive the actions are uniform random (policy version -1); after that the
 shared inference function `policy_step` acts on the padded observation. New weights are swapped in
@@ -45,12 +45,13 @@ from typing import Callable
 import numpy as np
 
 from selfdreamer.common.policy import policy_step
+from selfdreamer.common.seams import ChunkSink, WeightsSource
 from selfdreamer.protocol import encode
 
 from .accounting import BandwidthCounters, EpisodeBytes, episode_bytes
-from .env import Step
+from .frame_masking import Step
 from .episode import EpisodeMeta, EpisodeRecorder
-from .outbox import DISK_FULL, Outbox, OutboxFull
+from .outbox import DISK_FULL, OutboxFull
 
 log = logging.getLogger(__name__)
 
@@ -68,14 +69,14 @@ class EpisodeResult:
 
 
 class RandomPolicyOnly:
-    """Stands in for a WeightsReceiver when an edge runs without a cloud (benchmarks, tests)."""
+    """The WeightsSource of an edge without a cloud (benchmarks, tests): uniform random actions."""
 
-    def current(self):
+    def current(self) -> tuple[None, int]:
         return None, -1
 
 
 class Actor:
-    def __init__(self, env, weights, outbox: Outbox | None, meta: EpisodeMeta, chunk_steps: int,
+    def __init__(self, env, weights: WeightsSource, outbox: ChunkSink | None, meta: EpisodeMeta, chunk_steps: int,
                  seed: int = 0, step_hz: float = 0.0, disk_retry_s: tuple[float, float] = (0.2, 10.0)):
         self.env, self.weights, self.outbox = env, weights, outbox
         self.step_period = 1.0 / step_hz if step_hz > 0 else 0.0

@@ -4,7 +4,7 @@
     with Edge(server="tcp/cloud:7447", task="gym:InvertedPendulum-v5", mask_period=2, preset="small") as edge:
         edge.run(episodes=10)            # the exit status of selfdreamer-edge: 0 = all acknowledged
     with Edge(server=..., env=my_env, task="myrobot:make_env") as edge:
-        for step in edge.steps():        # the caller owns the loop: edge/env.py's Step, reset first
+        for step in edge.steps():        # the caller owns the loop: edge/frame_masking.py's Step, reset first
             ...
 
 Keyword arguments are the CLI's flags (`server`, `task`, `mask_period`, `edge_id`, `seed`, `outbox`,
@@ -12,8 +12,8 @@ Keyword arguments are the CLI's flags (`server`, `task`, `mask_period`, `edge_id
 as --set) and `values` (`{"edge.step_hz": 20}`); or a ready `cfg`. `env`: a Gymnasium env object
 made with render_mode="rgb_array" (it stays the caller's to close); `task` then names it on the wire
 and must equal the cloud's env.task (default: `gym:<its spec id>` when gymnasium.make made it).
-`transport`: a ready Transport (protocol/fake.py's FakeNetwork in tests); by default the Edge opens
-a Zenoh peer session to `server` and closes it in `close()`.
+`transport`: a ready TransportAPI (protocol/transport_api.py; in tests protocol/testing.py's fake); by
+default the Edge opens a Zenoh peer session to `server` and closes it in `close()`.
 
 The constructor fails before anything is sent: ConfigError / ValueError (one line, naming the
 setting) for the config, the identity and the environment (gymnasium missing, an unknown id, no
@@ -29,9 +29,11 @@ import time
 import zlib
 
 from selfdreamer.common.config import ConfigError, load_config, replace_path
+from selfdreamer.common.config.cli import EDGE_FLAGS, flag_values
 from selfdreamer.common.config.net import check_secure_endpoints, session_kwargs
 from selfdreamer.common.config.tasks import GYM_PREFIX, check_task, task_kind
 from selfdreamer.protocol import keys
+from selfdreamer.protocol.transport_api import TransportAPI
 
 from .process import EdgeProcess
 
@@ -42,14 +44,15 @@ def default_edge_id() -> str:
 
 
 def load_edge_identity(cfg):
-    """transport.secure: the edge's identity; its certificate's common name is the edge id."""
+    """transport.secure: the edge's identity; the edge id is the name in its certificate's common
+    name (`<id>@<tag>`, common/identity.py)."""
     from selfdreamer.common.identity import load_identity
     ident = load_identity(cfg.transport.secure)
     if ident.role != "edge":
         raise ValueError(f"transport.secure: {cfg.transport.secure} holds the {ident.role} identity "
                          f"{ident.name!r}; an edge needs DIR/edges/<edge-id>")
     if cfg.edge.edge_id and cfg.edge.edge_id != ident.name:
-        raise ValueError(f"edge.edge_id: {cfg.edge.edge_id!r} differs from the certificate's common name "
+        raise ValueError(f"edge.edge_id: {cfg.edge.edge_id!r} differs from the certificate's edge id "
                          f"{ident.name!r} ({ident.cert}); leave --edge-id out with --secure")
     check_secure_endpoints("edge.server", [cfg.edge.server])
     return ident
@@ -88,15 +91,14 @@ class Edge:
                  preset: str | None = None, *, env=None, edge_id: str | None = None, run_id: str | None = None,
                  seed: int | str | None = None, episodes: int | None = None, outbox: str | None = None,
                  secure: str | None = None, config: str | None = None, overrides=(), values: dict | None = None,
-                 cfg=None, transport=None, stop: threading.Event | None = None, torch_threads: int | None = 1):
+                 cfg=None, transport: TransportAPI | None = None, stop: threading.Event | None = None,
+                 torch_threads: int | None = 1):
         if cfg is None:
             if env is not None and task is None:
                 task = task_of_env(env)
-            flags = {"edge.server": server, "env.task": task, "env.mask_period": mask_period,
-                     "edge.edge_id": edge_id, "transport.run_id": run_id, "edge.episodes": episodes,
-                     "edge.outbox": outbox, "transport.secure": secure,
-                     "train.seed": None if seed == "auto" else seed}
-            given = {**(values or {}), **{k: v for k, v in flags.items() if v is not None}}
+            flags = dict(server=server, task=task, mask_period=mask_period, edge_id=edge_id, run_id=run_id,
+                         episodes=episodes, outbox=outbox, secure=secure, seed=None if seed == "auto" else seed)
+            given = {**(values or {}), **flag_values(flags, EDGE_FLAGS)}
             cfg = load_config(preset, file=config, overrides=overrides, values=given)
         elif env is not None and task_kind(cfg.env.task) == "dmc":
             raise ValueError(f"Edge(env=...): cfg.env.task is the DMC task {cfg.env.task!r}; set env.task to "
@@ -121,7 +123,7 @@ class Edge:
             raise
 
     def _build_env(self, user_env):
-        from .envs import make_env, wrap_env
+        from .env_factory import make_env, wrap_env
         e = self.cfg.env
         if user_env is None:
             self._envs = lambda seed, eval: make_env(e, seed, eval=eval)

@@ -18,7 +18,9 @@ Zenoh: a peer session without a listener, connected to --server (a router: the c
 or a stand-alone deploy/router.py). It opens at once even when the router is down and reconnects by
 itself; chunks wait in the outbox meanwhile. Useful settings (--set): edge.step_hz (keep a real
 device's control rate), edge.max_cloud_lag (pause between episodes while the learner owes more
-updates than this, keeping the train ratio in wall-clock time), edge.in_flight, edge.chunk_steps,
+updates than this, keeping the train ratio in wall-clock time), edge.nice (0-19: lower this
+process's priority, so that a learner on the same machine gets the cores first; the stacks set
+10), edge.in_flight, edge.chunk_steps,
 edge.outbox_max_bytes (back-pressure bound; at most what the outbox's disk holds at start),
 edge.retry_min_s / edge.retry_max_s (the back-off of uploads, and of outbox writes on a full disk),
 edge.stats_every_s.
@@ -47,8 +49,7 @@ from selfdreamer.common.config import ConfigError, cli
 from selfdreamer.protocol import ProtocolError
 from selfdreamer.protocol.session import TransportError
 
-from .api import Edge, default_edge_id, load_edge_identity  # noqa: F401  (the edge's parts: api.py, process.py)
-from .process import EdgeProcess  # noqa: F401
+from .api import Edge                 # the edge's parts: api.py (the Python API), process.py (its wiring)
 
 log = logging.getLogger("selfdreamer.edge")
 
@@ -65,7 +66,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--seed", type=_seed, help="environment and exploration seed, or 'auto' for one derived "
                     "from the edge id, so that replicas differ (default: train.seed)")
     ap.add_argument("--episodes", type=int, help="run N training episodes, exit once all are acknowledged")
-    ap.add_argument("--outbox", help="outbox folder (default: <tmp>/selfdreamer-outbox-<run>-<edge>)")
+    ap.add_argument("--outbox", help="outbox folder (default: $XDG_DATA_HOME/selfdreamer/outbox/<run>/<edge>, "
+                                         "i.e. ~/.local/share/...: it must outlive a reboot)")
     ap.add_argument("--background", help="natural-background videos folder (turns them on)")
     ap.add_argument("--deadline", type=float, help="give up after this many seconds (edge.deadline_s)")
     ap.add_argument("--summary", help="write the final counters here as JSON")
@@ -85,10 +87,7 @@ def _seed(text: str):
 
 
 def build_config(args):
-    values = {"env.task": args.task, "env.mask_period": args.mask_period, "edge.edge_id": args.edge_id,
-              "edge.server": args.server, "edge.episodes": args.episodes, "edge.outbox": args.outbox,
-              "train.seed": None if args.seed == "auto" else args.seed, "edge.deadline_s": args.deadline,
-              "transport.secure": args.secure}
+    values = cli.flag_values(args, cli.EDGE_FLAGS, seed=None if args.seed == "auto" else args.seed)
     if args.background:
         values.update({"env.natural_background": True, "env.background_dir": args.background})
     return cli.config_from_args(args, values)
@@ -102,6 +101,8 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         cfg = build_config(args)
+        if cfg.edge.nice:
+            os.nice(cfg.edge.nice)            # the learner on this machine gets the cores first
         edge = Edge(cfg=cfg, seed=args.seed, stop=stop)   # config, identity, env, then the session
     except (ConfigError, ProtocolError, ValueError, TransportError, OSError) as exc:
         return cli.fail("selfdreamer-edge", exc)

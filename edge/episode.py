@@ -19,7 +19,7 @@ import numpy as np
 from selfdreamer.protocol import EpisodeChunk
 from selfdreamer.protocol.masking import check_masking, is_kept, kept_steps, next_kept
 
-from .env import Step
+from .frame_masking import Step
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """A Gymnasium environment behind MaskedEnv's interface: pixels, frame masking, actions in [-1, 1].
 
     env = GymEnv(gymnasium_env, cfg.env, seed=0, task="gym.InvertedPendulum-v5")
-    step = env.reset()                    # edge/env.py's Step; step.index == 0, always kept
+    step = env.reset()                    # edge/frame_masking.py's Step; step.index == 0, always kept
     while not step.is_last:
         step = env.step(policy(step.obs))
 
@@ -27,7 +27,7 @@ import numpy as np
 from selfdreamer.common.config import EnvConfig
 from selfdreamer.protocol.masking import check_masking
 
-from .env import FrameMasking, Step
+from .frame_masking import FrameMasking, Step
 
 MAX_ACTION_DIM = 64                       # protocol: EpisodeChunk.actions has A in 1..64
 

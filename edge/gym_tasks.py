@@ -10,7 +10,7 @@
   `height` (and `camera_id`, below) that its signature takes.
 - `env.camera >= 0` passes `camera_id` (Gymnasium's MuJoCo envs take it); `env.render=fast` turns
   off the shadows and reflections of a MuJoCo env's model (`light_castshadow`, `mat_reflectance`:
-  what the DMC fast mode turns off, edge/render.py; pixel-identical to MuJoCo's scene flags, 20x
+  what the DMC fast mode turns off, edge/dmc_render.py; pixel-identical to MuJoCo's scene flags, 20x
   faster for HalfCheetah-v5 at 64x64 here). An env that cannot do either is refused.
 Every failure, a missing gymnasium included, is a ConfigError whose message is one line.
 """

@@ -59,6 +59,24 @@ class OutboxWriteError(OSError):
     """A chunk could not be written (ENOSPC, EDQUOT, EIO): nothing of it is on disk; retry later."""
 
 
+def default_root(run_id: str, edge_id: str, environ=None) -> str:
+    """Where an edge keeps its outbox (and weights-version.json) when edge.outbox is empty: a
+    persistent per-user data folder, `$XDG_DATA_HOME/selfdreamer/outbox/<run>/<edge>` (default
+    `~/.local/share/...`), never /tmp, which a reboot or a tmp cleaner empties: the unsent
+    chunks would be lost and the anti-rollback record with them."""
+    env = os.environ if environ is None else environ
+    data = env.get("XDG_DATA_HOME", "")
+    if not os.path.isabs(data):                 # the spec: a relative value is to be ignored
+        data = os.path.join(os.path.expanduser("~"), ".local", "share")
+    return os.path.join(data, "selfdreamer", "outbox", run_id, edge_id)
+
+
+def legacy_default_root(run_id: str, edge_id: str) -> str:
+    """The default of earlier versions (under the temporary folder), to point at leftovers there."""
+    import tempfile
+    return os.path.join(tempfile.gettempdir(), f"selfdreamer-outbox-{run_id}-{edge_id}")
+
+
 class OutboxInUse(RuntimeError):
     """Another live process holds this outbox (two edges must not share one folder)."""
 

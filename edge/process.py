@@ -1,6 +1,6 @@
 """One edge of Algorithm 1, its parts wired together: env, actor, outbox, uplink, weights, evals.
 
-    proc = EdgeProcess(cfg, net, stop, env=env)   # net: a Transport (or protocol/fake.py's)
+    proc = EdgeProcess(cfg, net, stop, env=env)   # net: a TransportAPI (zenoh, or the test fake)
     proc.start()                                  # token, uplink, weights, eval requests, stats
     status = proc.run(episodes=10)                # the exit status (0, 1, 3), as selfdreamer-edge's
     proc.stop_reason                              # "signal" (stop was set), "deadline" or None
@@ -16,7 +16,6 @@ import logging
 import os
 import queue
 import sys
-import tempfile
 import threading
 import time
 import zlib
@@ -24,6 +23,7 @@ import zlib
 import numpy as np
 
 from selfdreamer.protocol import EdgeStats, EvalRequest, EvalResult, ProtocolError, decode, encode, keys
+from selfdreamer.protocol.transport_api import TransportAPI
 
 log = logging.getLogger("selfdreamer.edge")
 
@@ -44,13 +44,13 @@ class EdgeProcess:
     `env`: the training env (default: make_env(cfg.env, cfg.train.seed)); `envs(seed, eval)` makes
     an eval episode's env (default: make_env), closed after each evaluation."""
 
-    def __init__(self, cfg, net, stop: threading.Event, identity=None, env=None, envs=None):
+    def __init__(self, cfg, net: TransportAPI, stop: threading.Event, identity=None, env=None, envs=None):
         from selfdreamer.common.policy import Policy
         from selfdreamer.common.weights import fingerprint
         from .actor import Actor, item_ids
-        from .envs import make_env
+        from .env_factory import make_env
         from .episode import EpisodeMeta
-        from .outbox import Outbox
+        from .outbox import Outbox, default_root as default_outbox, legacy_default_root
         from .uplink import Uplink
         from .weights import WeightsReceiver
 
@@ -59,19 +59,26 @@ class EdgeProcess:
         self.run_id, self.edge_id = cfg.transport.run_id, e.edge_id
         self.t0 = time.monotonic()
         self.deadline = self.t0 + e.deadline_s if e.deadline_s > 0 else float("inf")
-        outdir = e.outbox or os.path.join(tempfile.gettempdir(), f"selfdreamer-outbox-{self.run_id}-{self.edge_id}")
+        outdir = e.outbox or default_outbox(self.run_id, self.edge_id)
         envs = envs or (lambda seed, eval: make_env(cfg.env, seed, eval=eval))
         self._owns_env = env is None                    # an env handed in stays its owner's to close
         self.env = env if env is not None else envs(cfg.train.seed, False)
         self.outbox = Outbox(outdir, e.outbox_max_bytes)
+        old = legacy_default_root(self.run_id, self.edge_id)
+        if not e.outbox and os.path.isdir(old) and any(n.endswith(".chunk") for n in os.listdir(old)):
+            log.warning("%s (the outbox of earlier versions) still holds chunks; this edge uses %s: move them "
+                        "there, or pass --outbox %s to send them", old, outdir, old)
         # eval episodes: a fresh env per request, seeded by (train.eval_seed, edge, request)
         self._make_eval_env = lambda request_id: envs(eval_seed(cfg, self.edge_id, request_id), True)
         action_dim = self.env.action_dim
         fp = fingerprint(cfg.model, action_dim, cfg.agent.mask_aware)
         verifier = state_file = None
         if identity is not None:                          # --secure: signed weights, versions only go up
+            from selfdreamer.common.revocation import Watch
             from selfdreamer.protocol.signing import Verifier, load_verify_key
-            verifier = Verifier(load_verify_key(identity.verify_key))
+            key = load_verify_key(identity.verify_key)
+            # a weights key revoked in the folder's revoked.json is refused from then on, no restart needed
+            verifier = Verifier(key, distrusted=Watch(identity.revocations).weights_key_check(key))
             state_file = os.path.join(outdir, "weights-version.json")
         self.weights = WeightsReceiver(net, self.run_id, lambda: Policy(cfg.model, action_dim, cfg.agent.mask_aware).eval(), fp,
                                        stale_after_s=max(2.0, 3 * cfg.cloud.stats_every_s),
@@ -85,7 +92,10 @@ class EdgeProcess:
         self.returns: list[list] = []   # [env_step: int, return: float, policy_version: int, eval: 0/1]
         self.t_run = 0.0                                  # wall clock when the control loop began
         self.episode_log: list[list] = []            # [episode_id, return, policy_version, steps, chunks]
-        self._evals: queue.Queue = queue.Queue(16)
+        # at most one eval waits: a newer request replaces it (a flood of requests cannot keep this
+        # edge from collecting training episodes; issue 19)
+        self._evals: queue.Queue = queue.Queue(1)
+        self.evals_replaced = 0
         self._last_eval_id = -1
         self.bad_messages = 0
         self.learner_wait_s = 0.0
@@ -115,15 +125,23 @@ class EdgeProcess:
             return                                    # repeated announcements of one request
         self._last_eval_id = req.request_id
         try:
+            old = self._evals.get_nowait()
+        except queue.Empty:
+            old = None
+        if old is not None:
+            self.evals_replaced += 1
+            log.warning("eval request %d replaced by the newer %d (one eval waits at most)", old.request_id,
+                        req.request_id)
+        try:
             self._evals.put_nowait(req)
-        except queue.Full:
-            log.warning("eval request %d dropped: %d requests already waiting", req.request_id, self._evals.qsize())
+        except queue.Full:                            # another thread's put in between: keep that one
+            log.warning("eval request %d dropped: one request is already waiting", req.request_id)
 
     def counters(self) -> dict[str, float]:
-        a, up = self.actor, self.uplink.stats.snapshot()
+        a, up = self.actor, self.uplink.stats.counters()
         out = {"steps": a.steps, "env_steps": a.env_steps, "episodes": a.episodes,
                "unsaved_episodes": a.unsaved_episodes, "eval_episodes": a.eval_episodes,
-               **a.bandwidth.as_counters(),
+               **a.bandwidth.counters(),
                "sent_bytes": up["sent_bytes"], "acked_bytes": up["acked_bytes"], "acked": up["acked"],
                "duplicates": up["duplicates"], "rejected": up["rejected"], "retries": up["retries"],
                "outbox_depth": self.outbox.depth(), "outbox_bytes": self.outbox.bytes(),
@@ -134,8 +152,8 @@ class EdgeProcess:
                "bad_messages": self.bad_messages, "learner_wait_s": self.learner_wait_s,
                "architecture_mismatch": 1.0 if self.weights.mismatch else 0.0,
                "mask_period": self.env.period}
-        out.update(self.weights.snapshot())             # weights_bytes, policy_version, swaps, ...
-        net = self.net.counters.snapshot()
+        out.update(self.weights.counters())             # weights_bytes, policy_version, swaps, ...
+        net = self.net.counters()
         out["net_bytes_out"], out["net_bytes_in"] = net["bytes_out"], net["bytes_in"]
         return {k: float(v) for k, v in out.items()}
 
@@ -254,13 +272,17 @@ class EdgeProcess:
                 self._note_stop()
 
     def _episodes(self, target: int):
+        evaluated = False               # a training episode comes between two evals: requests cannot starve it
         while not self._out_of_time() and (target <= 0 or self.actor.episodes < target):
-            try:
-                req = self._evals.get_nowait()
-            except queue.Empty:
-                req = None
+            req = None
+            if not evaluated:
+                try:
+                    req = self._evals.get_nowait()
+                except queue.Empty:
+                    pass
             if req is not None:
                 self._run_eval(req)
+                evaluated = True
                 continue
             if self._mismatched():
                 continue
@@ -268,6 +290,7 @@ class EdgeProcess:
             res = yield from self.actor.episode(self.stop)
             if res is None:
                 return
+            evaluated = False
             self.returns.append([int(self.actor.env_steps), float(res.ret), int(res.policy_version), 0])
             self.episode_log.append([res.episode_id, res.ret, res.policy_version, res.steps, res.chunks])
             log.info("episode %d: %s return %.1f, policy v%d, %d chunks, %d wire bytes, outbox %d",
@@ -305,7 +328,7 @@ class EdgeProcess:
         a = self.actor
         why = f"stopped ({self.stop_reason})" if self.stop_reason else "done"
         return (f"{why}: {a.episodes} training episode(s) saved (every chunk in the outbox or acknowledged), "
-                f"{a.unsaved_episodes} finished but not saved; {self.uplink.stats.snapshot()['acked']} chunk(s) "
+                f"{a.unsaved_episodes} finished but not saved; {self.uplink.stats.counters()['acked']} chunk(s) "
                 f"acknowledged, {self.outbox.depth()} waiting in {self.outbox.root}")
 
     def wait_acked(self) -> bool:

@@ -22,7 +22,8 @@ import time
 from dataclasses import dataclass, field
 
 from selfdreamer.protocol import Ack, ProtocolError, decode
-from selfdreamer.protocol.netvalues import busy_reason
+from selfdreamer.protocol.busy import busy_reason
+from selfdreamer.protocol.transport_api import TransportAPI
 
 from .outbox import Item, Outbox
 
@@ -49,7 +50,7 @@ class UplinkStats:
             for k, v in kw.items():
                 setattr(self, k, getattr(self, k) + v)
 
-    def snapshot(self) -> dict[str, float]:
+    def counters(self) -> dict[str, float]:
         with self._lock:
             return {k: float(v) for k, v in vars(self).items() if not k.startswith("_")}
 
@@ -97,7 +98,7 @@ def backoff(attempts: int, lo: float, hi: float, rng: random.Random) -> float:
 class Uplink:
     """`item_ids(item) -> (episode_id, chunk_index)` lets a reply be checked against its item."""
 
-    def __init__(self, transport, outbox: Outbox, key: str, *, in_flight: int = 4, timeout: float = 10.0,
+    def __init__(self, transport: TransportAPI, outbox: Outbox, key: str, *, in_flight: int = 4, timeout: float = 10.0,
                  retry_min: float = 0.2, retry_max: float = 10.0, item_ids=None, seed: int = 0):
         if in_flight < 1:
             raise ValueError(f"edge.in_flight: must be >= 1, got {in_flight}")

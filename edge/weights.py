@@ -45,6 +45,7 @@ from selfdreamer.common.weights import WeightsMismatch, import_policy
 from selfdreamer.protocol import (CloudStats, PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode,
                                   encode, keys)
 from selfdreamer.protocol.delta import apply_delta
+from selfdreamer.protocol.transport_api import TransportAPI
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +53,7 @@ RECORD_RETRY_S = 5.0          # a weights-version record that could not be writt
 
 
 class WeightsReceiver:
-    def __init__(self, transport, run_id: str, make_policy: Callable[[], object], fingerprint: str,
+    def __init__(self, transport: TransportAPI, run_id: str, make_policy: Callable[[], object], fingerprint: str,
                  *, stale_after_s: float = 5.0, query_timeout: float = 10.0, verifier=None,
                  state_file: str | None = None, edge_id: str = "edge"):
         self.transport, self.run_id, self.edge_id = transport, run_id, edge_id
@@ -79,7 +80,7 @@ class WeightsReceiver:
         self.mismatch: str | None = None   # why the cloud's weights cannot be used here (architecture)
         self._stop = threading.Event()
         self._fetch_now = threading.Event()
-        self.counters = {"weights_bytes": 0, "weights_messages": 0, "weights_loaded": 0, "swaps": 0,
+        self._tally = {"weights_bytes": 0, "weights_messages": 0, "weights_loaded": 0, "swaps": 0,
                          "weights_refused": 0, "weights_bad": 0, "weights_stale": 0, "latest_queries": 0,
                          "weights_rejected_signature": 0, "weights_delta_loaded": 0,
                          "weights_delta_base_miss": 0, "weights_delta_bad": 0,
@@ -107,7 +108,7 @@ class WeightsReceiver:
     def _count(self, **kw: int) -> None:
         with self._lock:
             for k, v in kw.items():
-                self.counters[k] += v
+                self._tally[k] += v
 
     # -- receiving --------------------------------------------------------------------------
     def _on_weights(self, msg) -> None:
@@ -222,7 +223,7 @@ class WeightsReceiver:
         if now - self._last_refusal >= 1.0:
             self._last_refusal = now
             log.error("%s (%d refused for their signature so far)", text,
-                      self.counters["weights_rejected_signature"])
+                      self._tally["weights_rejected_signature"])
 
     def _on_cloud_stats(self, msg) -> None:
         try:
@@ -289,9 +290,9 @@ class WeightsReceiver:
                 self._load_lock.release()
         return self._active, self.version
 
-    def snapshot(self) -> dict[str, float]:
+    def counters(self) -> dict[str, float]:
         with self._lock:
-            out = {k: float(v) for k, v in self.counters.items()}
+            out = {k: float(v) for k, v in self._tally.items()}
         out["policy_version"] = float(self.version)
         out["weights_held_version"] = float(self._held[0] if self._held else self._loaded_version)
         return out

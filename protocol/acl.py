@@ -1,12 +1,19 @@
 """Who may do what on the network: the router's Zenoh `access_control` block, from the identities.
 
-    acl = access_control(edges=["edge-1", "edge-2"], readers=["dashboard"])   # a plain dict
-    SessionSpec(mode="router", ..., access_control=acl)
+    acl = access_control(edges={"edge-1": ["edge-1@5f0c1d2e3a4b5c6d"]}, readers={"dashboard": [...]},
+                         cloud=["cloud@0a1b2c3d4e5f6071"])            # a plain dict
+    SessionSpec(mode="router", ..., access_control=json.dumps(acl))
 
 Zenoh (1.x) enforces it in the router, per link, matching the peer's TLS certificate common name
 (`cert_common_names`, so it needs mTLS). "ingress" is what the router takes from that peer,
 "egress" what it forwards to it. Default deny: anything not granted below is dropped, including
 the declarations a subscriber or queryable needs to receive anything at all.
+
+Each identity's rules are scoped by its name (the edge id); its subject lists the exact common
+names admitted under that name. With `selfdreamer-secure` a common name is `<name>@<tag>`, one
+per issued certificate (common/identity.py), so the subject names exactly the certificates the
+cloud pinned: a revoked or replaced certificate of the same edge matches nobody. A plain list of
+names (`edges=["edge-1"]`) means common name = name (certificates from before the tags).
 
 | identity       | may                                                                            |
 |----------------|--------------------------------------------------------------------------------|
@@ -81,21 +88,35 @@ def cloud_rules() -> list[dict]:
             _rule("cloud:out", "egress", EVERY_MESSAGE, every)]
 
 
-def access_control(edges, readers=()) -> dict:
-    """The `access_control` config of a router: default deny, one subject per identity."""
-    edges, readers = sorted(set(edges)), sorted(set(readers))
+def _by_name(names) -> dict[str, list[str]]:
+    """{name: [common names]} from a mapping, or from plain names (each its own common name)."""
+    if isinstance(names, dict):
+        return {name: sorted(set(cns)) for name, cns in sorted(names.items())}
+    return {name: [name] for name in sorted(set(names))}
+
+
+def access_control(edges, readers=(), cloud=(CLOUD,)) -> dict:
+    """The `access_control` config of a router: default deny, one subject per identity.
+
+    `edges`, `readers`: names, or {name: [admitted certificate common names]}; `cloud`: the
+    common names of the cloud (and of routers holding its identity)."""
+    edges, readers, cloud = _by_name(edges), _by_name(readers), sorted(set(cloud))
     for name in (*edges, *readers):
         if name == CLOUD:
             raise ValueError(f"identity {name!r}: reserved for the cloud")
-    subjects = [{"id": "cloud", "cert_common_names": [CLOUD]}]
+    if not cloud:
+        raise ValueError("cloud: the cloud's common name is needed")
+    subjects = [{"id": "cloud", "cert_common_names": cloud}]
     policies = [{"id": "cloud", "subjects": ["cloud"], "rules": [r["id"] for r in cloud_rules()]}]
     rules = cloud_rules()
     for kind, names, make in (("edge", edges, edge_rules), ("reader", readers, reader_rules)):
-        for name in names:
+        for name, cns in names.items():
+            if not cns:
+                continue                           # nothing admitted under this name: no subject at all
             sid = f"{kind}:{name}"
             own = make(name)
             rules += own
-            subjects.append({"id": sid, "cert_common_names": [name]})
+            subjects.append({"id": sid, "cert_common_names": cns})
             policies.append({"id": sid, "subjects": [sid], "rules": [r["id"] for r in own]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}

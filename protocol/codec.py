@@ -24,7 +24,7 @@ import zstandard
 
 from . import messages
 from .errors import ProtocolError, short
-from .messages import SPECS, KINDS, TYPES, Array, ArrayMap
+from .messages import MAX_BODY_BYTES, SPECS, KINDS, TYPES, Array, ArrayMap
 
 MAGIC = b"SDRM"
 VERSION = 1
@@ -39,7 +39,7 @@ ENVELOPE_SIZE = ENVELOPE.size  # 24
 CRC_OFFSET = 20               # the crc covers envelope bytes [0, 20) and then the payload
 ALIGN = 8
 
-MAX_BODY_BYTES = 64 << 20     # decompressed body; the decompression-bomb bound
+# MAX_BODY_BYTES (64 MiB, messages.py): the decompressed body, the decompression-bomb bound
 MAX_PAYLOAD_BYTES = MAX_BODY_BYTES + (1 << 20)   # zstd may expand incompressible data slightly
 MAX_HEADER_BYTES = 2 << 20
 DEFAULT_LEVEL = 8             # see README "Compression": the plateau of ratio, ~0.1 ms per frame
@@ -217,15 +217,16 @@ def _decompress(payload: memoryview, body_len: int) -> bytes:
     except zstandard.ZstdError as error:
         raise ProtocolError("payload", f"not a zstd frame: {error}") from None
     if declared != zstandard.CONTENTSIZE_UNKNOWN and declared != body_len:
-        raise ProtocolError("body_len", f"envelope declares {body_len} bytes, the zstd frame "
-                                        f"header {declared}")
+        raise ProtocolError("payload", f"the zstd frame header declares {declared} bytes, the envelope's "
+                                       f"body_len {body_len}")
     try:
         body = _decompressor().decompress(payload, max_output_size=body_len, allow_extra_data=False)
     except zstandard.ZstdError as error:
         raise ProtocolError("payload", f"zstd frame does not decode to at most body_len {body_len} "
                                        f"bytes: {error}") from None
     if len(body) != body_len:
-        raise ProtocolError("body_len", f"declares {body_len} bytes, the zstd frame holds {len(body)}")
+        raise ProtocolError("payload", f"the zstd frame holds {len(body)} bytes, the envelope's body_len "
+                                       f"declares {body_len}")
     return body
 
 
@@ -271,7 +272,8 @@ def _fields(cls, header: dict, body: bytes, header_len: int) -> dict:
         raise ProtocolError(f"{cls.__name__}.{missing[0]}", "missing from the header")
     extra = [k for k in header if k not in names]
     if extra:
-        raise ProtocolError(f"{cls.__name__}", f"unexpected field {short(extra[0])}")
+        raise ProtocolError(f"{cls.__name__}.{field_name(extra[0])}", f"unexpected field {short(extra[0])}: "
+                                                                       f"{cls.__name__} has no such field")
     raw, slots = {}, []   # slot: (offset, length, dtype, shape, where, target dict, key in it)
     for name, kind in SPECS[cls]:
         where, value = f"{cls.__name__}.{name}", header[name]
@@ -288,6 +290,12 @@ def _fields(cls, header: dict, body: bytes, header_len: int) -> dict:
             raw[name] = value
     _place(slots, body, header_len)
     return raw
+
+
+def field_name(key) -> str:
+    """A header key as it appears in an error's field: as it is when it is an identifier of at most
+    80 characters, else its repr cut to 80 (attacker-chosen bytes never reach a log in full)."""
+    return key if isinstance(key, str) and key.isidentifier() and len(key) <= 80 else short(key)
 
 
 def _descriptor(where, desc, dtypes):

@@ -1,8 +1,12 @@
-"""What a PolicyDelta means: how an edge rebuilds a version from the one it holds, and the checksum
-that proves it got exactly the cloud's tensors (protocol/README.md, "kind 8: PolicyDelta").
+"""The PolicyDelta codec in one place (protocol/README.md, "kind 8: PolicyDelta"): how the cloud
+writes a version as its difference from one the edges hold, how an edge rebuilds it, the checksum
+that proves it got exactly the cloud's tensors, and how far a quantized copy is from the learner's.
 
-    tensors = apply_delta(held_tensors, held_version, delta)   # ProtocolError naming the field, or the result
+    entries = lossless_delta(base, target)                     # cloud: exact bit-pattern differences
+    entries, result = quantized_delta(base, target, tol)       # cloud: steps; result = what edges rebuild
+    tensors = apply_delta(held_tensors, held_version, delta)   # edge: ProtocolError naming the field, or the result
     tensor_digest(tensors)                                     # == delta.checksum when it worked
+    delta_error(result, target, tol)                           # <= 1: within quantized_delta's bound
 
 Entries per tensor of the held version (every one, nothing else):
 - lossless: uint16 (float16) / uint32 (float32), the wrapping difference of the bit patterns,
@@ -12,9 +16,10 @@ Entries per tensor of the held version (every one, nothing else):
   is q = ((byte[k // 2] >> 4 * (k % 2)) & 15) - 8, low nibble first; an odd count pads with 8);
   result = dtype(float32(held) + float32(q) * step), each operation rounded once (IEEE 754), so
   every machine gets the same bits; the cloud computes the checksum over exactly that.
-numpy only: no torch, no zenoh.
+numpy only: no torch, no zenoh (common/weights.py turns a Policy into these name -> array dicts).
 """
 import hashlib
+import numbers
 import struct
 
 import numpy as np
@@ -60,15 +65,25 @@ def unpack_nibbles(packed: np.ndarray, shape: tuple, where: str = "PolicyDelta.t
     return (flat[:n] - 8).reshape(shape)
 
 
+def _rebuild(base: np.ndarray, q: np.ndarray, step: np.float32, dtype: np.dtype) -> np.ndarray:
+    """dtype(float32(base) + float32(q) * step), each operation rounded once. A hostile step may
+    overflow to inf (or inf - inf to NaN): no warning, the caller refuses any non-finite result."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.asarray(base.astype(np.float32) + q.astype(np.float32) * step).astype(dtype)
+
+
 def apply_delta(held: dict, held_version: int, delta: PolicyDelta) -> dict[str, np.ndarray]:
     """The tensors of `delta.version`, rebuilt from the `held` tensors of `held_version`.
 
-    ProtocolError (field in brackets) when: the delta is against another version
-    [PolicyDelta.base_version]; it names a tensor the held version lacks or lacks one it has
-    [PolicyDelta.tensors]; an entry's shape differs from the held tensor's [PolicyDelta.tensors['name']];
-    the held tensors are not of `delta.dtype` [PolicyDelta.dtype]; a result is not finite
-    [PolicyDelta.tensors['name']]; or the result does not hash to `delta.checksum`
-    [PolicyDelta.checksum]. Nothing is changed in `held`."""
+    ProtocolError (field in brackets) when: `held_version` is not an int (a bool is not one)
+    [held_version]; the delta is against another version [PolicyDelta.base_version]; it names a
+    tensor the held version lacks or lacks one it has [PolicyDelta.tensors]; an entry's shape
+    differs from the held tensor's [PolicyDelta.tensors['name']]; the held tensors are not of
+    `delta.dtype` [PolicyDelta.dtype]; a result is not finite [PolicyDelta.tensors['name']]; or the
+    result does not hash to `delta.checksum` [PolicyDelta.checksum]. Nothing is changed in `held`.
+    Never a numpy warning instead: an overflow of a hostile step is a non-finite result."""
+    if isinstance(held_version, bool) or not isinstance(held_version, numbers.Integral):
+        raise ProtocolError("held_version", f"expected int, got {type(held_version).__name__} {short(held_version)}")
     if held_version != delta.base_version:
         raise ProtocolError("PolicyDelta.base_version", f"{delta.base_version}, but this edge holds version "
                                                         f"{held_version}")
@@ -92,11 +107,11 @@ def apply_delta(held: dict, held_version: int, delta: PolicyDelta) -> dict[str, 
             raise ProtocolError(where, f"shape {short(entry.shape)} ({entry.nbytes} bytes), but the held tensor's "
                                        f"is {short(base.shape)} ({base.nbytes} bytes)")
         if entry.dtype in QUANT_DTYPES:
-            step = np.float32(delta.tensors[name + STEP_SUFFIX])
-            result = np.asarray(base.astype(np.float32) + entry.astype(np.float32) * step).astype(dtype)
+            result = _rebuild(base, entry, np.float32(delta.tensors[name + STEP_SUFFIX]), dtype)
         else:
             bits = LOSSLESS_DTYPES[delta.dtype]
-            result = np.asarray(base.view(bits) + entry).view(dtype)   # unsigned: wraps, exactly the cloud's bits
+            with np.errstate(over="ignore"):   # unsigned: wraps, exactly the cloud's bits
+                result = np.asarray(base.view(bits) + entry).view(dtype)
         if not np.isfinite(result).all():
             raise ProtocolError(where, "rebuilds to NaN or inf")
         out[name] = result
@@ -106,3 +121,67 @@ def apply_delta(held: dict, held_version: int, delta: PolicyDelta) -> dict[str, 
                                                     f"says {delta.checksum[:16]}...: the held version "
                                                     f"{held_version} is not the cloud's")
     return out
+
+
+# ---------------------------------------------------------------- making deltas (the cloud's side)
+def lossless_delta(base: dict, target: dict) -> dict[str, np.ndarray]:
+    """name -> (target bits - base bits) mod 2**16 (float16) or 2**32 (float32): PolicyDelta's exact
+    entries. Both dicts hold the same names, shapes and float dtype."""
+    out = {}
+    for name, b in base.items():
+        t = target[name]
+        assert t.shape == b.shape and t.dtype == b.dtype, (name, t.shape, t.dtype, b.shape, b.dtype)
+        bits = LOSSLESS_DTYPES[b.dtype.name]
+        with np.errstate(over="ignore"):   # wraps
+            out[name] = np.asarray(np.array(t, order="C").view(bits) - np.array(b, order="C").view(bits))
+    return out
+
+
+def quantized_delta(base: dict, target: dict, tol: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(entries, result): tensors of 2+ dims move from `base` (what the edge holds, float16/32)
+    towards `target` (the learner's float32 values) in steps of 2 x tol x rms(target tensor) (sent
+    as 4-bit, int8 or int16 step counts, the narrowest that fits), so that
+
+        |result - target| <= tol x rms(target tensor) + one ulp of the result (its dtype, at |result|)
+
+    for every element; tensors of 0 or 1 dims (biases, norm gains) and any tensor whose steps would
+    not fit int16 get the exact bit-pattern difference to target rounded to the base dtype.
+    Error feedback: the next delta starts from `result`, so the error never accumulates.
+    `result` is exactly what apply_delta rebuilds from these entries."""
+    entries, result = {}, {}
+    for name, b in base.items():
+        w = np.asarray(target[name], np.float32)
+        assert w.shape == b.shape, (name, w.shape, b.shape)
+        dtype = b.dtype
+        rms = float(np.sqrt(np.mean(np.square(w, dtype=np.float64)))) if w.size else 0.0
+        step = np.float32(2.0 * tol * rms)
+        if w.ndim >= 2 and step > 0 and np.isfinite(step):
+            q = np.rint((w - b.astype(np.float32)) / step)
+            peak = float(np.abs(q).max()) if q.size else 0.0
+            if peak <= np.iinfo(np.int16).max:
+                q = q.astype(np.int8 if peak <= np.iinfo(np.int8).max else np.int16)
+                r = _rebuild(b, q, step, dtype)
+                bound = tol * rms + np.spacing(np.abs(r)).astype(np.float32)
+                if np.isfinite(r).all() and (np.abs(r.astype(np.float32) - w) <= bound).all():
+                    # |q| <= 7: two per byte (zstd spends >= 1 bit a byte: 11% fewer bytes 10 updates apart)
+                    entries[name] = pack_nibbles(q) if peak <= 7 else q
+                    entries[name + STEP_SUFFIX], result[name] = np.array(step), r
+                    continue
+        exact = w.astype(dtype)
+        entries.update(lossless_delta({name: b}, {name: exact}))
+        result[name] = exact
+    return entries, result
+
+
+def delta_error(result: dict, target: dict, tol: float) -> float:
+    """max over every element of |result - target| / (tol x rms(target tensor) + ulp of the result):
+    <= 1 when the edge's copy is within quantized_delta's bound (exact tensors count their rounding)."""
+    worst = 0.0
+    for name, r in result.items():
+        r, w = np.asarray(r), np.asarray(target[name], np.float32)
+        if not w.size:
+            continue
+        rms = float(np.sqrt(np.mean(np.square(w, dtype=np.float64))))
+        bound = tol * rms + np.spacing(np.abs(r)).astype(np.float32)
+        worst = max(worst, float((np.abs(r.astype(np.float32) - w) / bound).max()))
+    return worst

@@ -8,7 +8,8 @@ import queue
 import threading
 from typing import Callable
 
-from .netvalues import BUSY, Counters, Request
+from .busy import BUSY
+from .transport_api import Counters, Request
 
 log = logging.getLogger("selfdreamer.protocol.transport")
 
@@ -17,11 +18,15 @@ class _Dispatcher:
     """A bounded queue drained by `threads` daemon threads that call `handler(item)`.
 
     `latest_only` keeps a single slot that new items overwrite (weights: only the newest matters).
+    `gate(item) -> bool`, when given, runs first on the network's thread (so it must be quick and
+    never block): False means it answered the item itself and nothing is queued (a per-sender limit
+    applied before the shared queue, so one sender cannot fill it).
     """
 
     def __init__(self, name: str, handler: Callable, counters: Counters, *, queue_size: int = 64,
-                 threads: int = 1, latest_only: bool = False, on_full: Callable | None = None):
-        self.name, self.handler, self.counters = name, handler, counters
+                 threads: int = 1, latest_only: bool = False, on_full: Callable | None = None,
+                 gate: Callable | None = None):
+        self.name, self.handler, self.counters, self.gate = name, handler, counters, gate
         self.latest_only, self.on_full = latest_only, on_full
         self._queue: queue.Queue = queue.Queue(1 if latest_only else max(1, queue_size))
         self._slot_lock = threading.Lock()
@@ -35,6 +40,16 @@ class _Dispatcher:
         """Never blocks: called from zenoh's callback threads."""
         if self._stop.is_set():
             return False
+        if self.gate is not None:
+            try:
+                if not self.gate(item):
+                    return False
+            except Exception:               # a bug in the gate must not kill zenoh's thread
+                self.counters.add(handler_errors=1)
+                log.exception("gate of %s failed", self.name)
+                if isinstance(item, Request):
+                    item.reply_error(b"internal error")
+                return False
         if self.latest_only:
             with self._slot_lock:          # replace whatever is waiting by the newer item
                 with contextlib.suppress(queue.Empty):

@@ -20,6 +20,7 @@ from .keys import check_id
 from .masking import is_kept, kept_steps
 
 MAX_INT = 2**63 - 1          # every integer field fits a signed 64-bit integer
+MAX_BODY_BYTES = 64 << 20    # decompressed body (codec.py); also bounds any array's declared size
 MAX_CHUNK_STEPS = 10_000     # steps T in one EpisodeChunk
 MAX_EPISODE_STEPS = 1_000_000
 MAX_CHUNKS = 100_000         # chunks per episode
@@ -277,6 +278,9 @@ class ArrayMap:
             if array.ndim > MAX_TENSOR_NDIM or any(d > MAX_TENSOR_DIM for d in array.shape):
                 raise ProtocolError(where, f"shape {short(array.shape)} exceeds "
                                            f"{MAX_TENSOR_NDIM} dims of <= {MAX_TENSOR_DIM}")
+            if array.dtype.itemsize * math.prod(d for d in array.shape if d) > MAX_BODY_BYTES:
+                # what decode refuses (codec._descriptor): an empty array may not declare huge other sizes
+                raise ProtocolError(where, f"shape {short(array.shape)} exceeds MAX_BODY_BYTES {MAX_BODY_BYTES}")
             check_values(where, array, finite=True)
         return dict(value)
 

@@ -12,7 +12,8 @@ tls and quic need certificates (PEM files):
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable, Optional
 
 MODES = ("router", "client", "peer")
 SECURE = ("tls", "quic")           # endpoint protocols that need certificates
@@ -38,6 +39,9 @@ class SessionSpec:
     tls_mtls: bool = False                     # mutual TLS: clients present certificates too
     access_control: str = ""                   # router: zenoh `access_control` block, JSON (protocol/acl.py)
     gossip: bool = True                        # peer discovery; off: talk to the configured routers only
+    # router: called every ACL_POLL_S seconds; a new access control (JSON) reopens the session with it
+    # (common/admission.py: revocations and the cloud's list of edges, applied without a restart)
+    access_control_reload: Optional[Callable[[], Optional[str]]] = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         if self.mode not in MODES:

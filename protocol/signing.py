@@ -12,6 +12,7 @@ attacker bytes reach zstd and msgpack only after the signature holds. No torch, 
 """
 import hashlib
 import os
+from typing import Callable, Optional
 
 from cryptography.exceptions import InvalidSignature, UnsupportedAlgorithm
 from cryptography.hazmat.primitives import serialization
@@ -151,12 +152,17 @@ class Signer:
 
 class Verifier:
     """Holds the cloud's public key on an edge. verify() before decode(): it reads only the
-    envelope, so unverified bytes never reach zstd or msgpack. Cost: one sha512 pass over the message."""
+    envelope, so unverified bytes never reach zstd or msgpack. Cost: one sha512 pass over the message.
 
-    def __init__(self, public_key: Ed25519PublicKey):
+    `distrusted()`, if given, is asked before every message: a reason (the key was revoked, see
+    common/revocation.py) makes verify() refuse the message whatever its signature."""
+
+    def __init__(self, public_key: Ed25519PublicKey,
+                 distrusted: Optional[Callable[[], Optional[str]]] = None):
         _check_type(public_key, Ed25519PublicKey, "public_key")
         self._key = public_key
         self._id = key_id(public_key)
+        self._distrusted = distrusted
 
     @property
     def key_id(self) -> str:
@@ -164,6 +170,9 @@ class Verifier:
 
     def verify(self, data) -> None:
         """Return if ``data`` carries a valid signature by this key; ProtocolError ``signature`` if not."""
+        why = self._distrusted() if self._distrusted is not None else None
+        if why:
+            raise ProtocolError("signature", f"key {self._id} is no longer trusted: {why}")
         view = codec.byte_view(data)
         least = ENVELOPE_SIZE + SIGNATURE_SIZE
         if len(view) < ENVELOPE_SIZE:

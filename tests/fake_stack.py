@@ -8,8 +8,9 @@ on 127.0.0.1 publishing real CloudStats / EdgeStats messages, with none of the l
 --token-after seconds; `edge` declares keys.alive(run, edge_id). Both publish statistics every
 --every seconds whose counters grow like a real run's (uplink ~40x smaller than raw, returns
 rising with the policy version). --events FILE appends `<name> <event> <unix time>` lines
-(start, token, stop) so tests can check the order things happened in. SIGTERM/SIGINT stop
-cleanly (exit 0); --fail-after makes the process exit with --code instead.
+(start, token, stopping, stop) so tests can check the order things happened in. SIGTERM/SIGINT
+stop cleanly (exit 0), taking --stop-s seconds as a real program's final checkpoint does;
+--fail-after makes the process exit with --code instead.
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ def parse(argv=None):
     p.add_argument("--events", default="")
     p.add_argument("--ignore-term", action="store_true", help="ignore SIGTERM (to test SIGKILL escalation)")
     p.add_argument("--period", type=int, default=2)
+    p.add_argument("--stop-s", type=float, default=0.0, help="seconds a clean stop takes once asked for")
     return p.parse_args(argv)
 
 
@@ -131,6 +133,8 @@ def main(argv=None) -> int:
                 if tick % 20 == 0:
                     print(f"{name}: tick {tick}", flush=True)
             stop.wait(args.every)
+    event(args.events, name, "stopping")
+    time.sleep(args.stop_s)
     event(args.events, name, "stop")
     print(f"{name}: stopped", flush=True)
     return 0

@@ -86,9 +86,23 @@ class Proc:
             pass
 
 
-def launcher(compose: Path, logdir: Path, *extra, env=None) -> Proc:
-    return Proc([sys.executable, "-m", "selfdreamer.deploy.launch", str(compose), "--logdir", str(logdir),
+def launcher(compose: Path, logdir: Path, *extra, env=None, timeout_int: float | None = None) -> Proc:
+    """selfdreamer-launch on compose; timeout_int: under `timeout -s INT <timeout_int>`, as a CI job
+    or a script bounds it (Proc.p is then timeout's process, and launcher_pid() the launcher's)."""
+    bound = [] if timeout_int is None else ["timeout", "-s", "INT", str(timeout_int)]
+    return Proc([*bound, sys.executable, "-m", "selfdreamer.deploy.launch", str(compose), "--logdir", str(logdir),
                  "--progress-every", "2", *extra], env=env)
+
+
+def launcher_pid(proc: Proc, timeout: float = 10.0) -> int:
+    """The launcher's pid under `timeout` (its only child)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        kids = psutil.Process(proc.p.pid).children()
+        if kids:
+            return kids[0].pid
+        time.sleep(0.05)
+    raise AssertionError(f"no launcher under timeout (pid {proc.p.pid})")
 
 
 def get_json(url: str, timeout: float = 3.0):
@@ -113,7 +127,7 @@ def first(evts, name, what) -> float:
 def fake_compose(tmp_path: Path, zport: int, hport: int | None = None, *, run: str = "t",
                  cloud_args: str = "", edge_args: str = "", edges: int = 2, edge_restart: str = "no",
                  health: str = "interval: 5s\n      timeout: 4s\n      retries: 3\n      start_period: 30s\n      start_interval: 0.3s",
-                 edge_grace: str = "5s") -> Path:
+                 edge_grace: str = "5s", cloud_grace: str = "5s") -> Path:
     """A compose file whose cloud and edges are tests/fake_stack.py; the dashboard is the real one."""
     ev = "/logdir/events.txt"
     dash = "" if hport is None else f"""
@@ -135,7 +149,7 @@ services:
     healthcheck:
       test: ["CMD", "selfdreamer-launch", "probe", "tcp/127.0.0.1:{zport}", "--run", "{run}", "--timeout", "1"]
       {health}
-    stop_grace_period: 5s
+    stop_grace_period: {cloud_grace}
   edge:
     command: [python, "{FAKE}", edge, --connect, "tcp/127.0.0.1:{zport}", --run, {run}, --edge-id, "${{SD_INSTANCE}}",
               --events, {ev} {edge_args}]

@@ -15,14 +15,13 @@ import time
 
 import zenoh
 
-sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from selfdreamer.benchmarks.ingest import synthetic_chunks  # noqa: E402
-from selfdreamer.common.config.net import identity_kwargs  # noqa: E402
-from selfdreamer.common.identity import load_identity  # noqa: E402
-from selfdreamer.protocol import Ack, CloudStats, PolicyWeights, ProtocolError, decode, encode, keys  # noqa: E402
-from selfdreamer.protocol.session import SessionSpec  # noqa: E402
-from selfdreamer.protocol.signing import Signer, generate_signing_key  # noqa: E402
-from selfdreamer.protocol.transport import zenoh_config  # noqa: E402
+from selfdreamer.benchmarks.ingest import synthetic_chunks
+from selfdreamer.common.config.net import identity_kwargs
+from selfdreamer.common.identity import load_identity
+from selfdreamer.protocol import Ack, CloudStats, PolicyWeights, ProtocolError, decode, encode, keys
+from selfdreamer.protocol.session import SessionSpec
+from selfdreamer.protocol.signing import Signer, generate_signing_key
+from selfdreamer.protocol.transport import zenoh_config
 
 FORGED_VERSION = 1_000_000
 

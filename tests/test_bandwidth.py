@@ -10,7 +10,7 @@ import pytest
 from selfdreamer.benchmarks import bandwidth, cli, render_fast
 from selfdreamer.common.config import load_config
 from selfdreamer.edge.accounting import BandwidthCounters, episode_bytes
-from selfdreamer.edge.env import MaskedEnv
+from selfdreamer.edge.dmc_env import MaskedEnv
 from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder, chunk_bounds
 from selfdreamer.protocol import EpisodeChunk, decode, encode
 from selfdreamer.protocol.masking import is_kept
@@ -114,7 +114,7 @@ def test_episode_bytes_count_every_frame_kept_frames_and_every_wire_byte():
     totals = BandwidthCounters()
     totals.add(ep)
     totals.add(ep)
-    assert totals.as_counters()["raw_bytes"] == 2 * ep.raw and totals.episodes == 2
+    assert totals.counters()["raw_bytes"] == 2 * ep.raw and totals.episodes == 2
 
 
 def test_bandwidth_benchmark_runs_and_writes_records(tmp_path, capsys):

@@ -7,10 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from selfdreamer.cloud.batchworkers import BatchWorkers
+from selfdreamer.cloud.batchworkers import COUNTER_KEYS, BatchWorkers
 from selfdreamer.cloud.replay import BATCH_KEYS
 from selfdreamer.cloud.sampler import LocalBatches
 from selfdreamer.cloud.store import ChunkStore
+from selfdreamer.cloud.telemetry.schema import named
 
 from test_replay import SIZE, algorithm1_observations, synthetic_episode, true_frame
 
@@ -59,6 +60,11 @@ def workers(tmp_path):
         w.close()
 
 
+def held(counters):
+    """The replay's part of a batch source's counters (not its timing, workers or restarts)."""
+    return {k: counters[k] for k in COUNTER_KEYS}
+
+
 def test_batches_from_worker_processes_are_padded_windows_and_counters_follow_the_store(tmp_path, workers):
     store = ChunkStore(str(tmp_path / "store"))
     fill(store, range(2))
@@ -66,7 +72,7 @@ def test_batches_from_worker_processes_are_padded_windows_and_counters_follow_th
     assert wait_for(source.synced)
     local = LocalBatches(store, BATCH, LENGTH, 2, seed=3)
     try:
-        assert source.counters() == local.counters()
+        assert held(source.counters()) == held(local.counters())
         assert source.counters()["policy_steps_added"] == 2 * (STEPS - 1)
         for _ in range(6):
             batch = source.get(timeout=30)
@@ -108,12 +114,12 @@ def test_a_killed_batch_worker_is_restarted_and_counters_do_not_go_back(tmp_path
     (pid,) = source.pids()
     os.kill(pid, signal.SIGKILL)
     assert wait_for(lambda: source.pids() != [pid])
-    assert source.counters() == before                     # the restarted one has not synced yet, or has
+    assert held(source.counters()) == held(before)         # the restarted one has not synced yet, or has
     got = [source.get(timeout=30) for _ in range(4)]
     assert all(b is not None for b in got)
     for b in got:
         check_batch(b)
-    assert source.stats()["batch_worker_restarts"] == 1.0
+    assert named("replay", source.counters())["batch_worker_restarts"] == 1.0
 
 
 def test_nothing_to_sample_gives_none_not_a_hang(tmp_path, workers):

@@ -40,11 +40,13 @@ def write_history(path, t_end):
     return t_end - HISTORY_S
 
 
-@pytest.fixture
-def live_dashboard(tmp_path):
+@pytest.fixture(scope="module")
+def live_dashboard(tmp_path_factory):
     """A router publishing CloudStats, two edges publishing EdgeStats (tests/fake_stack.py), and the
     real dashboard following them over Zenoh on 127.0.0.1, given the cloud's logdir with an hour of
-    history (--max-points high enough that nothing is thinned during the test)."""
+    history (--max-points high enough that nothing is thinned during the module's tests). One for
+    the module: the tests only read what it serves."""
+    tmp_path = tmp_path_factory.mktemp("live_dashboard")
     HISTORY["start"] = write_history(tmp_path / "metrics.jsonl", time.time() - 60)
     zport = free_port()
     procs = [Proc([sys.executable, FAKE, "cloud", "--listen", f"tcp/127.0.0.1:{zport}", "--run", "b"])]

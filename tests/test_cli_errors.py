@@ -3,6 +3,7 @@ never a traceback, nothing written (README "The programs"; common/config/validat
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -72,15 +73,18 @@ def _cuda() -> bool:
 
 
 def test_every_program_refuses_bad_input_in_one_line(tmp_path):
-    failures = []
     env = dict(os.environ, MUJOCO_GL="egl")
-    for module, args, expected in bad_inputs(tmp_path):
+
+    def check(case):            # three programs at a time: each is mostly an interpreter importing torch
+        module, args, expected = case
         done = subprocess.run([PY, "-m", module, *args], capture_output=True, text=True, timeout=120, env=env,
                               stdin=subprocess.DEVNULL)
         lines = [l for l in done.stderr.splitlines() if l.strip()]
         ok = done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr and expected in lines[0]
-        if not ok:
-            failures.append(f"{module} {' '.join(args)}: rc {done.returncode}, stderr {done.stderr[-600:]!r}")
+        return None if ok else f"{module} {' '.join(args)}: rc {done.returncode}, stderr {done.stderr[-600:]!r}"
+
+    with ThreadPoolExecutor(3) as pool:
+        failures = [f for f in pool.map(check, bad_inputs(tmp_path)) if f]
     assert not (tmp_path / "never").exists(), "a refused start wrote its logdir"
     assert not failures, "\n".join(failures)
 

@@ -27,12 +27,14 @@ from selfdreamer.cloud import store as store_module
 from selfdreamer.cloud.checkpoint import RUN_META, checkpoint_path, load_checkpoint, rng_state, save_run
 from selfdreamer.cloud.ingest import IngestService, Rules
 from selfdreamer.cloud.store import ChunkStore, FreeSpace, StoreError
+from selfdreamer.cloud.telemetry.schema import named
 from selfdreamer.cloud.workers import WorkerPool
 from selfdreamer.common import metrics as metrics_module
 from selfdreamer.common.metrics import LogLimiter, MetricsLogger, read_metrics
 from selfdreamer.protocol import Ack, EpisodeChunk, decode, encode, keys
-from selfdreamer.protocol.netvalues import BUSY, STORAGE_FULL, busy, busy_reason
-from selfdreamer.protocol.transport import FakeNetwork, Reply
+from selfdreamer.protocol.busy import BUSY, STORAGE_FULL, busy, busy_reason
+from selfdreamer.protocol.testing import FakeNetwork
+from selfdreamer.protocol.transport_api import Reply
 
 RUN = "df"
 MiB = 1 << 20
@@ -459,7 +461,7 @@ def test_ingest_answers_busy_storage_full_below_the_watermark_and_resumes_by_its
     ingest.disk.free = 100 * MiB                                        # below cloud.min_free_bytes
     assert [ack_status(ingest.send(encode(make_chunk("e1-b")))) for _ in range(3)] == [b"busy: storage full"] * 3
     assert not ingest.stored("e1-b") and ingest.pool.processed == 1    # not even handed to a worker
-    c = ingest.svc.snapshot()
+    c = named("ingest", ingest.svc.counters())
     assert (c["ingest_busy_storage"], c["chunks_rejected"], c["ingest_busy"], c["ingest_pending"]) == (3, 0, 0, 0)
     assert len(messages(caplog, "storage full")) == 1                   # once when it starts
     ingest.disk.free = 2 << 30                                          # space came back
@@ -480,7 +482,7 @@ def test_a_store_write_that_fails_anyway_is_busy_not_rejected(ingest, monkeypatc
         assert ack_status(ingest.send(encode(make_chunk("e1-a")))) == payload
         if code == errno.EIO:                                         # not a space problem: tried each time
             assert ack_status(ingest.send(encode(make_chunk("e1-a")))) == payload
-    c = ingest.svc.snapshot()
+    c = named("ingest", ingest.svc.counters())
     assert c["chunks_rejected"] == 0 and c["ingest_store_errors"] == c["ingest_busy_storage"] >= 1
     [logged] = messages(caplog, "answered busy")                       # rate limited, with the path
     assert "cannot store chunk e1-a~000000" in logged and str(ingest.pool.store_root) in logged
@@ -504,7 +506,7 @@ def test_a_worker_bug_is_answered_busy_at_once_not_left_to_time_out(ingest, monk
         assert [ack_status(ingest.send(encode(make_chunk("e1-a")))) for _ in range(2)] == \
             [b"busy: internal error: RuntimeError"] * 2
         assert time.monotonic() - t0 < 5
-    assert ingest.svc.snapshot()["ingest_errors"] == 2 and ingest.svc.fair.in_flight("e1") == 0
+    assert named("ingest", ingest.svc.counters())["ingest_errors"] == 2 and ingest.svc.fair.in_flight("e1") == 0
     assert len(messages(caplog, "ingest worker failed")) == 1 and caplog.records[0].exc_info
     assert ack_status(ingest.send(encode(make_chunk("e1-a")))) == "stored"
 
@@ -586,7 +588,7 @@ def test_the_uplink_counts_a_busy_reason_as_busy_logs_it_once_and_keeps_the_chun
         assert wait_for(lambda: box.depth() == 0, 10)
     finally:
         up.stop()
-    s = up.stats.snapshot()
+    s = up.stats.counters()
     assert s["busy"] == 9 and s["acked"] == 5 and s["rejected"] == 0 and box.quarantined == 0
     assert state["stored"] == {f"chunk-{i}".encode() for i in range(4)} | {b"chunk-x"}
     started = messages(caplog, "storage full")
@@ -607,7 +609,9 @@ def test_the_cloud_trains_and_publishes_through_a_failed_checkpoint_a_full_disk_
         tmp_path, monkeypatch, caplog):
     from selfdreamer.cloud import publisher as publisher_module
     from selfdreamer.cloud.checkpoint import checkpoint_bytes
-    from selfdreamer.cloud.server import METRICS_FIELDS, STORAGE_MARGIN, CloudServer
+    from selfdreamer.cloud.checkpointing import STORAGE_MARGIN
+    from selfdreamer.cloud.server import CloudServer
+    from selfdreamer.cloud.telemetry.schema import METRICS_FIELDS
     from selfdreamer.common.config import load_config
     cfg = load_config("debug", overrides=[f"transport.run_id={RUN}", "cloud.workers=0", "cloud.publish_every=1",
                                           "cloud.downlink_budget=1000000", "cloud.stats_every_s=1000"])
@@ -655,7 +659,7 @@ def test_the_cloud_trains_and_publishes_through_a_failed_checkpoint_a_full_disk_
         with monkeypatch.context() as m:
             m.setattr(os, "fdopen", full_fdopen)
             server.checkpoint()
-        assert server.checkpoint_failures == 1
+        assert server.checkpointer.failures == 1
         [failed] = messages(caplog, "not written to")
         assert str(tmp_path / "checkpoint.pt") in failed and "No space left on device" in failed
         assert _snapshot(tmp_path, "checkpoint") == before             # intact, no tmp left
@@ -686,13 +690,13 @@ def test_the_cloud_trains_and_publishes_through_a_failed_checkpoint_a_full_disk_
 
         # 3. metrics.jsonl and the weights-version record cannot be written: counted, the loop goes on
         with monkeypatch.context() as m:
-            m.setattr(metrics_module.os, "write", FailingWrite(errno.ENOSPC, fds={server.metrics._fd}))
+            m.setattr(metrics_module.os, "write", FailingWrite(errno.ENOSPC, fds={server.recorder.metrics._fd}))
             server.publish_stats()
             m.setattr(publisher_module, "atomic_write", lambda *a: (_ for _ in ()).throw(oserror(errno.ENOSPC)))
             version = server.publisher.version
             train(1)
-            assert server.publisher.version == version and server.publish_failures >= 1
-        server._publish_after = 0.0                                    # (instead of waiting RETRY_S)
+            assert server.publisher.version == version and server.publisher.publish_failures >= 1
+        server.publisher.retry_at = 0.0                                # (instead of waiting RETRY_S)
         train(1)
         assert server.publisher.version > version
         rec = server.publish_stats()

@@ -16,15 +16,13 @@ What must hold (what a user relies on when a disk fills):
 import json
 import os
 import shutil
-import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
-from test_integration import (PY, Procs, cloud_args, edge_args, expected_chunks, records, stored_chunks,
-                              summary, wait_until)
+from test_integration import (NO_EVAL, PY, Procs, cloud_args, edge_args, expected_chunks, records,
+                              stored_chunks, summary, wait_until)
 from selfdreamer.deploy.relay import free_port
 
 pytestmark = pytest.mark.slow
@@ -96,12 +94,12 @@ def test_full_disks_lose_nothing_and_stop_nobody(tmp_path):
     fillers = []
     try:
         procs.start("cloud", cloud_args(run, logdir, listen=server, extra=[
-            f"cloud.min_free_bytes={MIN_FREE}", "train.checkpoint_every=2", "cloud.checkpoint_every_s=1"]))
+            f"cloud.min_free_bytes={MIN_FREE}", "train.checkpoint_every=2", "cloud.checkpoint_every_s=1", *NO_EVAL]))
         wait_until(lambda: "cloud serving run" in procs.log("cloud"), 60, procs, "the cloud to start")
         for i, name in enumerate(("e1", "e2")):
             # the outboxes (and the summaries) go on the small edge disk; the process logs stay on the big one
             procs.start(name, edge_args(run, server, name, 2, 11 + i, EPISODES, edge_fs,
-                                        extra=["edge.retry_max_s=0.5", "edge.step_hz=20"]))
+                                        extra=["edge.retry_max_s=0.5"]))
         alive = lambda: all(p.poll() is None for p, _ in procs.procs.values())
         wait_until(lambda: len(stored_chunks(logdir)[1]) >= 6, 90, procs, "the first chunks stored")
 

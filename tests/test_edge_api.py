@@ -1,4 +1,4 @@
-"""The Python API of an edge (edge/api.py) over protocol/fake.py's FakeNetwork, against a fake
+"""The Python API of an edge (edge/api.py) over protocol/testing.py's FakeNetwork, against a fake
 cloud that runs the real ingest (cloud/ingest.py's rules, a ChunkStore): the README's example,
 a factory task, steps() owned by the caller, mask-period counters, and cloud.accept_periods."""
 import logging
@@ -17,7 +17,7 @@ from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import load_config
 from selfdreamer.edge import api
 from selfdreamer.protocol import keys
-from selfdreamer.protocol.transport import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 
 RUN = "api"
 QUICK = ["edge.chunk_steps=8", "edge.retry_min_s=0.02", "edge.retry_max_s=0.2", "edge.stats_every_s=0.2"]

@@ -14,11 +14,11 @@ import pytest
 from selfdreamer.common.config import load_config
 from selfdreamer.edge import api
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
-from selfdreamer.edge.envs import wrap_env
+from selfdreamer.edge.env_factory import wrap_env
 from selfdreamer.edge.episode import EpisodeMeta
 from selfdreamer.edge.outbox import Outbox, OutboxFull, OutboxWriteError
 from selfdreamer.protocol import EpisodeChunk, decode
-from selfdreamer.protocol.transport import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 from test_edge_api import QUICK, RUN, cloud_for, edge_kw
 from tests.tiny_env import TinyEnv
 

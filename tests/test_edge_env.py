@@ -11,8 +11,8 @@ from dm_control import suite
 from selfdreamer.common.config import load_config
 from selfdreamer.edge.background import (ProceduralBackground, background_mask, composite,
                                          make_background, read_video)
-from selfdreamer.edge.env import MaskedEnv
-from selfdreamer.edge.tasks import default_camera, resolve_task
+from selfdreamer.edge.dmc_env import MaskedEnv
+from selfdreamer.edge.dmc_tasks import default_camera, resolve_task
 
 
 def env_cfg(**kw):

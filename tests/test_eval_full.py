@@ -7,10 +7,10 @@ import numpy as np
 from selfdreamer.common.config import load_config
 from selfdreamer.common.metrics import read_metrics
 from selfdreamer.deploy import single
-from selfdreamer.edge.envs import make_env
+from selfdreamer.edge.env_factory import make_env
 from selfdreamer.edge.process import EdgeProcess
 from selfdreamer.protocol import EvalRequest, EvalResult, decode, keys
-from selfdreamer.protocol.fake import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 
 from test_outbox_uplink import wait_for
 from test_single import tiny
@@ -66,7 +66,7 @@ def test_the_tracker_records_both_curves_and_the_dashboard_draws_them():
     from selfdreamer.cloud.evaluation import EvalTracker
     from selfdreamer.deploy.dashboard.state import RunState
     from selfdreamer.protocol import EvalRequest, encode
-    from selfdreamer.protocol.netvalues import Message
+    from selfdreamer.protocol.transport_api import Message
     net = FakeNetwork()
     requests = []
     net.transport("edge").subscribe(keys.eval_request("r"), lambda m: requests.append(decode(m.payload)))

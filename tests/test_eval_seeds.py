@@ -9,10 +9,10 @@ import numpy as np
 
 from selfdreamer.common.config import load_config
 from selfdreamer.deploy import single
-from selfdreamer.edge.envs import make_env
+from selfdreamer.edge.env_factory import make_env
 from selfdreamer.edge.process import EdgeProcess, eval_seed
 from selfdreamer.protocol import EvalRequest
-from selfdreamer.protocol.fake import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 
 from test_single import tiny
 

@@ -26,8 +26,9 @@ import pytest
 
 from selfdreamer.cloud.fairness import IN_FLIGHT, RATE, TABLE, EdgeLimiter, check_limits
 from selfdreamer.cloud.ingest import IngestService
+from selfdreamer.cloud.telemetry.schema import named
 from selfdreamer.protocol import keys
-from selfdreamer.protocol.transport import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 
 RUN = "fr"
 
@@ -201,7 +202,7 @@ def test_service_answers_busy_over_an_edges_in_flight_cap():
         for t, box in held + [other]:
             t.join()
             assert box[0].ok, box
-        c = svc.snapshot()
+        c = named("ingest", svc.counters())
         assert (c["ingest_busy_edge_in_flight"], c["ingest_busy_edge_rate"], c["ingest_busy"]) == (1, 0, 0)
         assert c["chunks_stored"] == 3 and c["ingest_edges_tracked"] == 2 and c["ingest_pending"] == 0
         assert svc.fair.in_flight("flood") == 0                             # answered: the slots are free
@@ -231,7 +232,7 @@ def test_service_answers_busy_over_an_edges_byte_rate():
         for t, box in (first, late):
             t.join()
             assert box[0].ok
-        c = svc.snapshot()
+        c = named("ingest", svc.counters())
         assert (c["ingest_busy_edge_rate"], c["ingest_busy_edge_in_flight"], c["chunks_stored"]) == (1, 0, 2)
     finally:
         svc.close()
@@ -247,7 +248,7 @@ def test_every_answer_frees_the_slot():
         settle(lambda: len(pool.tasks) == 1)
         [busy] = edge.get(keys.ingest(RUN, "e2"), b"b", timeout=5)               # the pool's queue is full
         assert busy.payload == b"busy" and svc.fair.in_flight("e2") == 0
-        assert svc.snapshot()["ingest_busy"] == 1
+        assert named("ingest", svc.counters())["ingest_busy"] == 1
         time.sleep(0.3)
         edge.get(keys.ingest(RUN, "e2"), b"c", timeout=0.5)                      # expires e1's query
         stuck[0].join()

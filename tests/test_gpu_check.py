@@ -77,8 +77,11 @@ def test_a_non_finite_loss_is_a_fail_line_and_a_non_zero_exit(tmp_path):
 @pytest.mark.timeout(300)
 def test_the_smoke_script_runs_end_to_end(tmp_path):
     """`bash benchmarks/gpu_check.sh --smoke`: the learner cells, the render probe, the cloud with two
-    real edges, the bounded compile cell, the hours line and the JSON (about 80 s on 2 cores)."""
-    p = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--smoke", "--out", str(tmp_path)],
+    real edges, the bounded compile cell, the hours line and the JSON (about 50 s on 2 cores: the
+    edges run 15 s, not the profile's 20, and the compile cell, which a CPU never finishes in the
+    smoke profile's 15 s either, is cut off after 5)."""
+    p = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--smoke", "--e2e-s", "15",
+                        "--compile-cap-s", "5", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=280, env=_env(), cwd=ROOT)
     out = p.stdout
     assert p.returncode == 0, out[-6000:] + p.stderr[-3000:]

@@ -13,7 +13,7 @@ from selfdreamer.cloud.ingest import Rules, check_chunk
 from selfdreamer.common.config import ConfigError, load_config
 from selfdreamer.common.config.tasks import (DMC_TASKS, canonical_task, check_task, task_from_wire, task_kind,
                                              wire_task)
-from selfdreamer.edge.envs import make_env, wrap_env
+from selfdreamer.edge.env_factory import make_env, wrap_env
 from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder
 from selfdreamer.protocol import keys
 

@@ -13,10 +13,11 @@ import pytest
 
 from selfdreamer.cloud.ingest import IngestService
 from selfdreamer.cloud.store import ChunkStore
+from selfdreamer.cloud.telemetry.schema import named
 from selfdreamer.cloud.workers import PER_WORKER, WORKER_DIED, WorkerPool
 from selfdreamer.edge.uplink import interpret
 from selfdreamer.protocol import encode, keys
-from selfdreamer.protocol.transport import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 
 from test_transport_cloud import RULES, RUN, make_chunk
 
@@ -103,7 +104,7 @@ def test_a_worker_sigkilled_mid_flood_loses_nothing_and_jams_nothing(service):
         # nothing jammed: the other worker goes on answering while the victim is being replaced
         assert wait_for(lambda: pool.worker_states()[1]["served"] >= other["served"] + 2, 30), \
             (other, pool.worker_states())
-        assert wait_for(lambda: pool.stats()["worker_restarts"] == kills, 30)
+        assert wait_for(lambda: named("workers", pool.counters())["worker_restarts"] == kills, 30)
         assert wait_for(lambda: pool.worker_states()[0]["alive"], 30)
         assert pool.worker_states()[0]["pid"] != victim["pid"]
         before = edges.count()
@@ -117,9 +118,9 @@ def test_a_worker_sigkilled_mid_flood_loses_nothing_and_jams_nothing(service):
     # the chunks the dead workers held were answered busy at once (not left to time out), and retried
     assert edges.retries.get(f"busy: {WORKER_DIED}", 0) >= kills, edges.retries
     assert set(edges.retries) <= {f"busy: {WORKER_DIED}", "busy"}, edges.retries
-    stats = pool.stats()
+    stats = named("workers", pool.counters())
     assert stats["worker_restarts"] == kills and stats["ingest_queue"] == 0
-    c = svc.snapshot()
+    c = named("ingest", svc.counters())
     assert c["chunks_stored"] + c["chunks_duplicate"] == len(want) and c["chunks_rejected"] == 0
     assert c["ingest_pending"] == 0 and c["ingest_errors"] >= kills
 
@@ -132,8 +133,8 @@ def test_a_worker_killed_while_idle_is_replaced_and_ingest_goes_on(service):
     time.sleep(0.3)                                   # both workers wait for tasks now
     for pid in pool.pids():
         os.kill(pid, signal.SIGKILL)
-    assert wait_for(lambda: pool.stats()["worker_restarts"] == 2, 30)
+    assert wait_for(lambda: named("workers", pool.counters())["worker_restarts"] == 2, 30)
     edges = Edges(net, n=2, chunks=2 * PER_WORKER, first=1).start()
     assert edges.join() and edges.count() == 4 * PER_WORKER
     assert len(store()) == 4 + 4 * PER_WORKER
-    assert pool.stats()["worker_restarts"] == 2
+    assert named("workers", pool.counters())["worker_restarts"] == 2

@@ -27,12 +27,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
+from selfdreamer.benchmarks.children import Children, read_log, sets
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.common.config import load_config
 from selfdreamer.common.metrics import read_metrics
 from selfdreamer.deploy.relay import free_port
-from selfdreamer.protocol import Ack, EdgeStats, EpisodeChunk, decode, encode, keys
+from selfdreamer.protocol import Ack, EdgeStats, decode, encode, keys
 
 pytestmark = pytest.mark.slow
 
@@ -44,27 +45,24 @@ CLOUD_SET = ENV_SET + ["train.prefill=40", "train.pretrain=1", "cloud.publish_ev
                        "train.eval_every=160", "train.eval_eps=2", "cloud.eval_timeout_s=60"]
 EDGE_SET = ENV_SET + ["edge.chunk_steps=8", "edge.stats_every_s=0.5", "edge.retry_min_s=0.1",
                       "edge.retry_max_s=1.0", "edge.ack_timeout_s=5", "edge.step_hz=40"]
-
-
-def sets(items):
-    return [a for item in items for a in ("--set", item)]
+NO_EVAL = ["train.eval_every=1000000000"]   # for the tests that check no evaluation: edges that only collect
 
 
 class Procs:
-    """Processes started by a test; `close()` kills each by PID (process group) if still alive."""
+    """Processes started by a test, by name (`python -m ARGS`, output in FOLDER/NAME.log); `close()`
+    kills each with its process group (spawned ingest workers share it), alive or not."""
 
     def __init__(self, folder):
-        self.folder, self.procs = folder, {}
+        self.folder, self.procs, self.children = folder, {}, Children()
 
     def start(self, name, args):
-        log = open(os.path.join(self.folder, f"{name}.log"), "w")
-        p = subprocess.Popen([PY, "-m", *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        self.procs[name] = (p, log)
+        path = os.path.join(self.folder, f"{name}.log")
+        p = self.children.start([PY, "-m", *args], path)
+        self.procs[name] = (p, path)
         return p
 
     def log(self, name):
-        with open(os.path.join(self.folder, f"{name}.log")) as fh:
-            return fh.read()
+        return read_log(self.procs[name][1])
 
     def tail(self):
         return "\n".join(f"--- {n} (rc {p.poll()}) ---\n{self.log(n)[-3000:]}" for n, (p, _) in self.procs.items())
@@ -86,15 +84,7 @@ class Procs:
         return self.wait(name, timeout)
 
     def close(self):
-        for p, log in self.procs.values():
-            if p.poll() is None:
-                os.kill(p.pid, signal.SIGKILL)
-            try:
-                os.killpg(p.pid, signal.SIGKILL)     # spawned ingest workers share the group
-            except (ProcessLookupError, PermissionError):
-                pass
-            p.wait(10)
-            log.close()
+        self.children.close()
 
 
 def wait_until(pred, timeout, procs, what):
@@ -188,7 +178,7 @@ def test_1_every_chunk_exactly_once_padding_and_weights(mixed_edges):
     assert {e.episode_id.split("-")[0]: store.load(e).period for e in store.entries()} == {"p1": 1, "p2": 2, "p3": 3}
 
     # the padded sequences are exactly what the edges' policies saw: re-simulate each edge's env
-    from selfdreamer.edge.env import MaskedEnv
+    from selfdreamer.edge.dmc_env import MaskedEnv
     replay = Replay(store)
     for s, period, seed in ((s1, 1, 3), (s2, 2, 1), (s3, 3, 2)):
         cfg = load_config("debug", overrides=ENV_SET + [f"env.mask_period={period}"])
@@ -221,7 +211,7 @@ def test_1_every_chunk_exactly_once_padding_and_weights(mixed_edges):
     assert last["train_ratio"] == pytest.approx(last["train_ratio_target"], rel=0.2)
     assert last["policy_lag_updates"] is None or last["policy_lag_updates"] >= 0
     assert any(r["train_return"] is not None for r in records(logdir))
-    from selfdreamer.cloud.server import METRICS_FIELDS
+    from selfdreamer.cloud.telemetry.schema import METRICS_FIELDS
     for r in records(logdir) + records(logdir, "eval"):             # every field is documented
         assert {k for k in r if not k.startswith("loss/")} <= set(METRICS_FIELDS), set(r) - set(METRICS_FIELDS)
     ev = records(logdir, "eval")[0]
@@ -275,7 +265,8 @@ def test_3a_edge_before_cloud_and_cloud_sigkill_resume(tmp_path):
         n_before = len(records(logdir))
         assert procs.procs["e1"][0].poll() is None, "the edge must still be running"
         time.sleep(1.0)
-        procs.start("cloud2", cloud_args(run, logdir, listen=f"tcp/127.0.0.1:{port}"))
+        # the restart resumes without evaluations (a resumable key): the edge's last episodes go faster
+        procs.start("cloud2", cloud_args(run, logdir, listen=f"tcp/127.0.0.1:{port}", extra=NO_EVAL))
         wait_until(lambda: "cloud serving run" in procs.log("cloud2"), 60, procs, "the cloud to restart")
         assert procs.wait("e1", 150) == 0, procs.tail()
         s = summary(folder, "e1")
@@ -304,7 +295,7 @@ def test_3b_router_apart_from_cloud_sigkilled(tmp_path):
     try:
         procs.start("router1", router)
         time.sleep(1.0)
-        procs.start("cloud", cloud_args(run, logdir, connect=f"tcp/127.0.0.1:{rport}", workers=1))
+        procs.start("cloud", cloud_args(run, logdir, connect=f"tcp/127.0.0.1:{rport}", workers=1, extra=NO_EVAL))
         procs.start("e1", edge_args(run, f"tcp/127.0.0.1:{rport}", "e1", 2, 4, 16, folder))
         wait_until(lambda: len(stored_chunks(logdir)[1]) >= 9, 90, procs, "9 stored chunks")
         assert procs.procs["e1"][0].poll() is None, "the edge must still be running"
@@ -358,7 +349,9 @@ def test_4_malformed_messages_rejected_counted_and_run_goes_on(tmp_path):
                 acks = [decode(r.payload, expect=Ack) for r in replies if r.ok]
                 assert [a.status for a in acks] == ["rejected"], (name, replies)
                 assert acks[0].reason, name
-            assert not any(r.ok for r in q.get(b"\x02" * 1_500_000))   # above the transport limit: dropped
+            # above the transport limit: dropped, so no reply comes (2 s of silence say so as well as 10)
+            big = net.querier(keys.ingest(run, "mal"), timeout=2)
+            assert not any(r.ok for r in big.get(b"\x02" * 1_500_000))
             bad_stats = [b"junk", encode(EdgeStats(run_id=run, edge_id="victim", time=1.0, counters={}, returns=[]))]
             for payload in bad_stats:
                 net.put(keys.edge_stats(run, "mal"), payload, block=True)
@@ -389,6 +382,7 @@ def test_5_edge_exit_status_resume_and_signals(tmp_path):
         args = edge_args(run, f"tcp/127.0.0.1:{port}", "e1", 2, 6, 1, folder)
         args[args.index("--deadline") + 1] = "6"                      # no cloud will ever answer
         procs.start("lonely", args)
+        procs.start("badcfg", ["selfdreamer.cloud.cli", "--preset", "nope", "--logdir", folder])   # meanwhile
         assert procs.wait("lonely", 60) == 1
         log = procs.log("lonely")
         assert "deadline passed with 3 chunk(s) not acknowledged" in log and "no cloud ingest reachable" in log
@@ -399,7 +393,6 @@ def test_5_edge_exit_status_resume_and_signals(tmp_path):
         assert "outbox-e1 (3 chunks waiting)" in procs.log("forever")          # the restart resumed it
         t0 = time.monotonic()
         assert procs.stop("forever", 15) == 0 and time.monotonic() - t0 < 10
-        procs.start("badcfg", ["selfdreamer.cloud.cli", "--preset", "nope", "--logdir", folder])
         assert procs.wait("badcfg", 60) == 2 and "invalid choice: 'nope'" in procs.log("badcfg")
     finally:
         procs.close()

@@ -71,7 +71,7 @@ def test_gym_cloud_and_two_p2_edges(tmp_path):
         assert versions[0] == -1 and versions[-1] >= 1 and versions == sorted(versions), versions
 
     # the padded replay is what each edge's policy saw: re-simulate its episodes in order
-    from selfdreamer.edge.envs import make_env
+    from selfdreamer.edge.env_factory import make_env
     replay = Replay(store)
     cfg = load_config("debug", overrides=ENV_SET + ["env.mask_period=2"])
     for edge, seed in edges.items():

@@ -11,7 +11,7 @@ import time
 import psutil
 import pytest
 
-from launch_util import events, fake_compose, first, free_port, get_json, launcher
+from launch_util import events, fake_compose, first, free_port, get_json, launcher, launcher_pid
 from selfdreamer.deploy.compose import load_project
 from selfdreamer.deploy.console import Console
 from selfdreamer.deploy.supervisor import Supervisor
@@ -70,6 +70,35 @@ def test_stack_starts_in_order_streams_prefixed_logs_and_stops_in_reverse(tmp_pa
     kinds = {json.loads(l)["kind"] for l in (logdir / "stats.jsonl").read_text().splitlines()}
     assert kinds == {"edge", "cloud"}
     assert "edge-1: alive" in (logdir / "logs" / "edge-1.log").read_text()
+
+
+def test_timeout_int_stops_in_order_and_only_a_later_second_interrupt_kills(tmp_path, procs):
+    """Under `timeout -s INT` the launcher hears one stop request twice (timeout signals the launcher,
+    then its whole group; a loaded machine runs the launcher's handler in between): that is no
+    second interrupt. A person's second Ctrl-C, later, still kills what has not stopped."""
+    zport = free_port()
+    compose = fake_compose(tmp_path, zport, edges=2, edge_args=", --stop-s, '1'", edge_grace="10s",
+                           cloud_args=", --stop-s, '60'", cloud_grace="60s")
+    la = launcher(compose, tmp_path / "logs", "--no-report", timeout_int=300)
+    procs.append(la)
+    la.wait_line("all 2 edges are stepping", 60)
+    pid = launcher_pid(la)
+    t = time.monotonic()
+    os.kill(pid, signal.SIGINT)                           # what timeout sends first ...
+    time.sleep(0.05)
+    os.killpg(la.p.pid, signal.SIGINT)                    # ... then its group; timeout itself forwards it again
+    la.wait_line("edge-2 stopped (exited with code 0)", 20)
+    la.wait_line("edge-1 stopped (exited with code 0)", 20)
+    la.wait_for(lambda: ("cloud", "stopping") in [e[:2] for e in events(tmp_path / "logs" / "events.txt")],
+                20, "the cloud to start stopping")
+    ev = events(tmp_path / "logs" / "events.txt")
+    assert first(ev, "cloud", "stopping") > max(first(ev, "edge-1", "stop"), first(ev, "edge-2", "stop"))
+    assert "SIGKILL" not in la.text() and "stopping (received SIGINT)" in la.text()
+    time.sleep(max(0.0, t + 1.5 - time.monotonic()))
+    os.kill(pid, signal.SIGINT)                           # the second Ctrl-C: the cloud's 60 s stop is cut short
+    assert la.wait(30) == 0, la.text()                    # timeout passes on the launcher's status
+    assert "cloud-1 did not stop (second interrupt): SIGKILL" in la.text()
+    assert la.text().count("did not stop") == 1 and "exit 0" in la.lines[-1]
 
 
 def test_a_failing_edge_stops_the_stack_with_a_nonzero_exit(tmp_path, procs):

@@ -110,3 +110,55 @@ def test_checker_catches_a_forbidden_import(tmp_path, monkeypatch):
     finally:
         fake.unlink()
     assert found == ["selfdreamer.cloud.replay", "selfdreamer.cloud", "zenoh"], found
+
+
+TEST_DOUBLES = ("selfdreamer.protocol.testing",)   # modules of test doubles (and tests/ itself)
+
+
+def _is_test_double(name: str) -> bool:
+    return name.split(".")[0] == "tests" or any(name == m or name.startswith(m + ".") for m in TEST_DOUBLES)
+
+
+def test_no_production_module_imports_a_test_double():
+    # FakeNetwork and its kind live in protocol/testing.py for tests; a production path that
+    # imported them would run on an in-process network without anyone noticing.
+    bad = [f"{p.relative_to(ROOT)}:{line} {name}" for layer, p in _modules() for name, line in _imports(p, layer)
+           if _is_test_double(name) and p.relative_to(ROOT).as_posix() != "protocol/testing.py"]
+    assert not bad, f"production modules import test doubles: {bad}"
+    for module in TEST_DOUBLES:       # the check names modules that exist
+        assert (ROOT / pathlib.Path(*module.split(".")[1:])).with_suffix(".py").is_file(), module
+
+
+def test_checker_sees_an_imported_test_double():
+    probe = ROOT / "protocol" / "_layering_probe.py"
+    probe.write_text("from .testing import FakeNetwork\nfrom selfdreamer.protocol import testing\n"
+                     "import tests.fake_stack\n")
+    try:
+        found = [n for n, _ in _imports(probe, "protocol")]
+    finally:
+        probe.unlink()
+    assert found == ["selfdreamer.protocol.testing.FakeNetwork", "selfdreamer.protocol.testing", "tests.fake_stack"]
+    assert all(_is_test_double(n) for n in found), found
+    assert not _is_test_double("selfdreamer.protocol.transport_api")
+
+
+MAX_PROJECT_IMPORTS = 12      # a cloud/ module that needs more is doing more than one thing
+
+
+def _project_module(name: str) -> str | None:
+    """The selfdreamer module an import name refers to (`from x import y`: x.y when y is a module)."""
+    parts = name.split(".")
+    if parts[0] != "selfdreamer" or len(parts) < 2:
+        return None
+    rel = pathlib.Path(*parts[1:])
+    if (ROOT / rel).with_suffix(".py").is_file() or (ROOT / rel / "__init__.py").is_file():
+        return name
+    return ".".join(parts[:-1])
+
+
+def test_no_cloud_module_imports_more_than_twelve_project_modules():
+    counts = {p.relative_to(ROOT).as_posix(): {_project_module(n) for n, _ in _imports(p, layer)} - {None}
+              for layer, p in _modules() if layer == "cloud"}
+    bad = {p: sorted(m) for p, m in counts.items() if len(m) > MAX_PROJECT_IMPORTS}
+    assert not bad, f"cloud modules importing more than {MAX_PROJECT_IMPORTS} project modules: {bad}"
+    assert len(counts["cloud/cli.py"]) >= 5              # the count sees relative and lazy imports

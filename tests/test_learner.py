@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdreamer.cloud.agent import Learner
+from selfdreamer.cloud.learn import Learner
 from selfdreamer.common.config import load_config
 from selfdreamer.common.layers import l2_normalize
 
@@ -57,6 +57,16 @@ def test_every_algorithm_trains_with_finite_losses(algo):
     after = _params(learner)
     assert not torch.equal(before["policy.actor.mean.weight"], after["policy.actor.mean.weight"])
     assert not torch.equal(before["policy.rssm.gru.layer.weight"], after["policy.rssm.gru.layer.weight"])
+
+
+@pytest.mark.parametrize("algo", sorted(EXPECTED))
+def test_each_algorithm_is_one_object_with_its_terms_and_modules(algo):
+    learner = Learner.of(_cfg(algo), A, "cpu", seed=0)
+    assert learner.algorithm.name == algo
+    assert {f"{k}_loss" for k in learner.scales} == EXPECTED[algo]          # a scale for every term
+    shared = {"policy", "reward_head", "critic", "target_critic"}
+    assert set(learner.modules) == shared | set(learner.algorithm.modules)
+    assert all(getattr(learner, name) is module for name, module in learner.algorithm.modules.items())
 
 
 def test_seeded_update_is_deterministic_on_cpu():

@@ -84,7 +84,7 @@ def _zero_noise():
 
 def _group_checks(group):
     """Run in each of two spawned ranks (ranks.run_local); returns what the tests compare."""
-    from selfdreamer.cloud.agent import Learner
+    from selfdreamer.cloud.learn import Learner
     out = {"rank": group.rank}
 
     # 3. control and broadcasts
@@ -199,9 +199,9 @@ def test_placement_devices_and_config_rules():
 
 
 def test_metrics_fields_name_the_learners():
-    from selfdreamer.cloud.server import METRICS_FIELDS
+    from selfdreamer.cloud.telemetry.schema import METRICS_FIELDS, named
     assert {"learners", "allreduce_s"} <= set(METRICS_FIELDS)
-    assert set(ranks.single_stats()) == {"learners", "allreduce_s"}
+    assert set(named("group", ranks.single_counters())) == {"learners", "allreduce_s"}
 
 
 # ---------------------------------------------------------------------------------------------

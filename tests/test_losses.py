@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from selfdreamer.cloud.augment import random_shift
-from selfdreamer.cloud.behavior import lambda_return
-from selfdreamer.cloud.losses import PrototypeHead, kl_balance, proto_losses, sinkhorn, tpc_losses
-from selfdreamer.cloud.optim import Optimizer
+from selfdreamer.cloud.learn.augment import random_shift
+from selfdreamer.cloud.learn.behavior import lambda_return
+from selfdreamer.cloud.learn.losses import PrototypeHead, kl_balance, proto_losses, sinkhorn, tpc_losses
+from selfdreamer.cloud.learn.optim import Optimizer
 from selfdreamer.common.rssm import State
 
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from selfdreamer.cloud.agent import Learner
-from selfdreamer.cloud.losses.act import act_losses, transition_pairs
+from selfdreamer.cloud.learn import Learner
+from selfdreamer.cloud.learn.losses.act import act_losses, transition_pairs
 from selfdreamer.common.config import load_config
 from selfdreamer.common.encoder import preprocess_image
 

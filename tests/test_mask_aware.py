@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdreamer.cloud.agent import Learner
+from selfdreamer.cloud.learn import Learner
 from selfdreamer.common.config import load_config
 from selfdreamer.common.rssm import RSSM
 from selfdreamer.protocol.masking import is_kept

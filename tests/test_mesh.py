@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from test_integration import (Procs, cloud_args, edge_args, expected_chunks, records, stored_chunks, summary,
-                              wait_until)
+from test_integration import (NO_EVAL, Procs, cloud_args, edge_args, expected_chunks, records, stored_chunks,
+                              summary, wait_until)
 from selfdreamer.deploy.relay import free_port
 
 pytestmark = pytest.mark.slow
@@ -35,7 +35,7 @@ def test_router_b_sigkilled_and_restarted_mid_upload_loses_and_duplicates_nothin
         procs.start("router_b1", router_args(port_b, connect=port_a))
         wait_until(lambda: "routing on" in procs.log("router_a") and "routing on" in procs.log("router_b1"), 30,
                    procs, "both routers")
-        procs.start("cloud", cloud_args(run, logdir, connect=f"tcp/127.0.0.1:{port_a}", workers=1))
+        procs.start("cloud", cloud_args(run, logdir, connect=f"tcp/127.0.0.1:{port_a}", workers=1, extra=NO_EVAL))
         wait_until(lambda: "cloud serving run" in procs.log("cloud"), 60, procs, "the cloud to start")
         edges = ("m1", "m2")
         for i, edge in enumerate(edges):

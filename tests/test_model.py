@@ -8,7 +8,7 @@ import torch
 from selfdreamer.common.config import load_config
 from selfdreamer.common.dists import TanhNormal, diag_gaussian_kl, gaussian_std
 from selfdreamer.common.encoder import ConvEncoder, preprocess_image
-from selfdreamer.common.heads import MLP, Actor
+from selfdreamer.common.heads import MLP, ActorHead
 from selfdreamer.common.policy import Policy, policy_step
 from selfdreamer.common.rssm import RSSM, LayerNormGRUCell
 
@@ -125,7 +125,7 @@ def test_tpc_posterior_reads_only_the_embedding_and_uses_the_prior_std():
 
 def test_actor_tanh_normal():
     torch.manual_seed(0)
-    actor = Actor(8, 3, layers=2, units=16, min_std=0.1, mean_scale=5.0, mode_samples=50)
+    actor = ActorHead(8, 3, layers=2, units=16, min_std=0.1, mean_scale=5.0, mode_samples=50)
     big = actor(torch.randn(4, 8) * 100)
     assert torch.all(big.mean.abs() <= 5.0) and torch.all(big.std >= 0.1)
     assert torch.all(big.rsample().abs() <= 1)

@@ -8,10 +8,9 @@ import torch
 
 from selfdreamer.common.config import load_config, replace_path
 from selfdreamer.common.policy import Policy, policy_step
-from selfdreamer.common.weights import (WeightsMismatch, delta_error, export_policy, fingerprint, import_policy,
-                                        lossless_delta, quantized_delta)
+from selfdreamer.common.weights import WeightsMismatch, export_policy, fingerprint, import_policy
 from selfdreamer.protocol import PolicyDelta, decode, encode
-from selfdreamer.protocol.delta import apply_delta, tensor_digest
+from selfdreamer.protocol.delta import apply_delta, delta_error, lossless_delta, quantized_delta, tensor_digest
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ import time
 import pytest
 
 from selfdreamer.cloud.limiter import RateLimiter
+from selfdreamer.cloud.telemetry.schema import named
 from selfdreamer.edge.outbox import Outbox, OutboxFull, OutboxInUse
 
 
@@ -110,9 +111,9 @@ def test_limiter_schedule():
 
 
 def test_limiter_measures_waiting():
-    lim = RateLimiter(ratio=1.0, prefill=0, log_after_s=0.0)
-    lim.waiting(0, 0, now=10.0)
-    lim.waiting(0, 0, now=10.5)
+    lim = RateLimiter(ratio=1.0, prefill=0)
+    lim.waiting(now=10.0)
+    lim.waiting(now=10.5)
     lim.running(now=12.0)
     lim.running(now=13.0)                              # not waiting: nothing added
     assert lim.waits == 1 and lim.wait_s == pytest.approx(2.0)
@@ -120,4 +121,4 @@ def test_limiter_measures_waiting():
     other = RateLimiter(ratio=1.0, prefill=0)
     other.load_state_dict(state)
     assert other.waits == 1 and other.wait_s == pytest.approx(2.0)
-    assert lim.stats(5, 2)["limiter_lag"] == 3
+    assert named("limiter", lim.counters(5, 2))["limiter_lag"] == 3

@@ -12,7 +12,7 @@ import pytest
 from selfdreamer.common.config import load_config
 from selfdreamer.common.policy import Policy
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly, item_ids
-from selfdreamer.edge.env import MaskedEnv
+from selfdreamer.edge.dmc_env import MaskedEnv
 from selfdreamer.edge.episode import EpisodeMeta
 from selfdreamer.edge.outbox import Outbox
 from selfdreamer.protocol import EpisodeChunk, decode

@@ -5,7 +5,9 @@ import time
 from selfdreamer.edge.outbox import Outbox
 from selfdreamer.edge.uplink import Uplink, interpret
 from selfdreamer.protocol import Ack, encode
-from selfdreamer.protocol.transport import BUSY, FakeNetwork, Reply
+from selfdreamer.protocol.busy import BUSY
+from selfdreamer.protocol.testing import FakeNetwork
+from selfdreamer.protocol.transport_api import Reply
 
 RUN = "r1"
 
@@ -84,7 +86,7 @@ def test_everything_acked_exactly_once_and_rejects_quarantined(tmp_path):
     finally:
         up.stop()
     assert cloud.stored == {f"chunk-{i}".encode() for i in range(20)}
-    s = up.stats.snapshot()
+    s = up.stats.counters()
     assert s["acked"] == 20 and s["rejected"] == 1 and s["busy"] == 3 and s["retries"] >= 3
     assert box.quarantined == 1
     assert s["sent_bytes"] == sum(len(p) for p in cloud.seen)
@@ -100,7 +102,7 @@ def test_outage_then_recovery_loses_nothing(tmp_path):
     up.start()
     try:
         time.sleep(0.3)
-        assert box.depth() == 5 and up.stats.snapshot()["sent_bytes"] == 0   # waits without sending
+        assert box.depth() == 5 and up.stats.counters()["sent_bytes"] == 0   # waits without sending
         cloud = FakeCloud(net)
         net.up = True
         assert wait_for(lambda: box.depth() == 0)
@@ -117,10 +119,10 @@ def test_cloud_that_never_answers_keeps_items(tmp_path):
     box.put(b"x", "e-0")
     up.start()
     try:
-        assert wait_for(lambda: up.stats.snapshot()["attempts"] >= 3)
+        assert wait_for(lambda: up.stats.counters()["attempts"] >= 3)
     finally:
         up.stop()
-    assert box.depth() == 1 and up.stats.snapshot()["acked"] == 0
+    assert box.depth() == 1 and up.stats.counters()["acked"] == 0
 
 
 def test_several_in_flight(tmp_path):

@@ -1,7 +1,6 @@
 """The cloud's own progress line (cloud/progress.py): a pure function of a stats record, logged at
 most every so often from the stats clock, with the ETA to train.steps and the uplink savings."""
 import logging
-import threading
 import types
 
 from selfdreamer.cloud.progress import CloudProgress, duration, progress_line, savings
@@ -67,18 +66,17 @@ def test_logged_at_most_every_so_often_with_the_rate_since_the_last_line(caplog)
 
 
 def test_the_cloud_server_logs_it_where_it_writes_the_stats_record(caplog):
-    """CloudServer.publish_stats on a stand-in server: the record goes to metrics.jsonl, the line to the log."""
-    from selfdreamer.cloud.server import CloudServer
+    """CloudRecorder.publish (what CloudServer.publish_stats calls) with stand-ins: the record goes to
+    metrics.jsonl, the line to the log."""
+    from selfdreamer.cloud.telemetry.recorder import CloudRecorder
     written, put = [], []
     clock = Clock()
-    fake = types.SimpleNamespace(
-        record=lambda: (dict(RECORD), ["edge-1"]), metrics=types.SimpleNamespace(write=written.append),
-        _lock=threading.Lock(), edge_stats=dict(EDGES), run_id="r",
-        net=types.SimpleNamespace(put=lambda key, payload: put.append(key)),
-        progress=CloudProgress(100_000, every_s=15.0, clock=clock))
+    recorder = CloudRecorder(metrics=types.SimpleNamespace(write=written.append), run={},
+                             progress=CloudProgress(100_000, every_s=15.0, clock=clock),
+                             transport=types.SimpleNamespace(put=lambda key, payload: put.append(key)), run_id="r")
     caplog.set_level(logging.INFO, logger="selfdreamer.cloud.progress")
     clock.t = 20
-    CloudServer.publish_stats(fake)
+    recorder.publish(dict(RECORD), dict(EDGES), ["edge-1"])
     assert written and put == ["selfdreamer/r/stats/cloud"]
     assert any("up 2.1 MB wire / 88 MB raw (42x)" in r.getMessage() for r in caplog.records)
 

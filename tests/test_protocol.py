@@ -323,14 +323,14 @@ def test_rejects_zstd_frame_whose_header_lies_about_its_size():
     assert frame[4] == 0xA0                            # single segment, 4-byte content size at 5..8
     frame[5:9] = struct.pack("<I", 2**32 - 1)          # claims 4 GiB: must not be allocated
     assert zstandard.get_frame_parameters(bytes(frame)).content_size == 2**32 - 1
-    with rejects("body_len", "4294967295"):
+    with rejects("payload", "4294967295", "body_len 100000"):    # a zstd problem (section 6)
         decode(codec.pack_envelope(3, codec.FLAG_ZSTD, 100_000, 10, bytes(frame)))
 
 
 def test_rejects_zstd_frame_declaring_another_size_than_body_len():
     body = encode(SAMPLES["ack"])                      # any bytes: the frame holds 2x body_len
     frame = zstandard.ZstdCompressor(level=1).compress(body * 2)
-    with rejects("body_len", str(len(body))):
+    with rejects("payload", str(len(body))):
         decode(codec.pack_envelope(3, codec.FLAG_ZSTD, len(body), 10, frame))
 
 
@@ -348,7 +348,7 @@ def test_rejects_body_shorter_than_declared():
     body = zstandard.ZstdDecompressor().decompress(data[24:])
     frame = zstandard.ZstdCompressor(write_content_size=False).compress(body)
     _, _, _, _, _, body_len, header_len, _ = struct.unpack_from("<4sHBBIIII", data)
-    with rejects("body_len", "holds"):
+    with rejects("payload", "holds", f"body_len declares {body_len + 8}"):
         decode(codec.pack_envelope(3, codec.FLAG_ZSTD, body_len + 8, header_len, frame))
 
 
@@ -434,8 +434,12 @@ def test_rejects_missing_field():
 
 def test_rejects_extra_field():
     header = fields_of(SAMPLES["ack"])[0]
-    with rejects("Ack", "unexpected field 'priority'"):
+    with rejects("Ack.priority", "unexpected field 'priority'"):     # Type.field, as for a missing one
         decode(raw_message(Ack, {**header, "priority": 1}))
+    with rejects("Ack.'not a name'", "unexpected field"):          # not an identifier: its repr
+        decode(raw_message(Ack, {**header, "not a name": 1}))
+    with rejects(f"Ack.'{'x' * 76}...", "unexpected field"):       # its repr, cut to 80 characters
+        decode(raw_message(Ack, {**header, "x" * 1000: 1}))
 
 
 def test_rejects_wrong_dtype_in_descriptor():

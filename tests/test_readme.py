@@ -7,7 +7,7 @@ README = (ROOT / "README.md").read_text()
 
 
 def test_every_metrics_field_is_documented():
-    from selfdreamer.cloud.server import METRICS_FIELDS
+    from selfdreamer.cloud.telemetry.schema import METRICS_FIELDS
     documented = set(re.findall(r"^\| `([^`]+)` \|", README, flags=re.M))
     missing = sorted(set(METRICS_FIELDS) - documented)
     assert not missing, f"metrics.jsonl fields missing from README.md: {missing}"

@@ -6,7 +6,7 @@ import pytest
 
 from selfdreamer.cloud.replay import Replay
 from selfdreamer.cloud.store import ChunkStore
-from selfdreamer.edge.env import Step
+from selfdreamer.edge.frame_masking import Step
 from selfdreamer.edge.episode import EpisodeMeta, EpisodeRecorder
 from selfdreamer.protocol import EpisodeChunk, decode, encode
 from selfdreamer.protocol.masking import is_kept
@@ -85,7 +85,7 @@ def test_padded_sequence_reconstruction_equals_algorithm_1(period):
 @pytest.mark.parametrize("period", [2, 3])
 def test_padded_sequence_equals_what_a_real_masked_env_showed_the_policy(period):
     from selfdreamer.common.config import load_config
-    from selfdreamer.edge.env import MaskedEnv
+    from selfdreamer.edge.dmc_env import MaskedEnv
     cfg = load_config("debug", overrides=[f"env.mask_period={period}", "env.time_limit=24",
                                           "env.task=reacher_easy", "env.render=fast"])
     rng = np.random.default_rng(0)

@@ -202,7 +202,7 @@ def test_edge_refuses_an_edge_id_that_differs_from_its_certificate(tmp_path, sec
     base = [PY, "-m", "selfdreamer.edge.cli", "--preset", "debug", "--secure", str(ids / "edges" / "edge-1")]
     done = subprocess.run(base + ["--server", "tls/localhost:7447", "--edge-id", "edge-2"],
                           capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and "differs from the certificate's common name 'edge-1'" in done.stderr, done.stderr
+    assert done.returncode == 2 and "differs from the certificate's edge id 'edge-1'" in done.stderr, done.stderr
     done = subprocess.run(base + ["--server", "tcp/127.0.0.1:7447"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "edge.server: --secure needs tls/ or quic/" in done.stderr, done.stderr
 
@@ -243,10 +243,10 @@ def test_edge_refuses_forged_truncated_replayed_and_unsigned_weights(tmp_path, s
     for bad in (bytes(forged), good[3][:-10], good[3][:-64], _weights(policy, 9, fp), other_key):
         assert not rx.offer(bad)
         rejected += 1
-        assert rx.snapshot()["weights_rejected_signature"] == rejected
+        assert rx.counters()["weights_rejected_signature"] == rejected
     assert not rx.offer(good[1])                     # replayed older: never moves the edge back
-    assert rx.snapshot()["weights_stale"] == 1
-    assert rx.current()[1] == 2 and rx.snapshot()["weights_loaded"] == 1
+    assert rx.counters()["weights_stale"] == 1
+    assert rx.current()[1] == 2 and rx.counters()["weights_loaded"] == 1
 
     # a restart remembers: the old version is still refused, the one it had is accepted again
     rx2 = WeightsReceiver(None, "r", make, fp, verifier=verifier, state_file=state)

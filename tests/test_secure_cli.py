@@ -58,6 +58,11 @@ def cn(c: x509.Certificate) -> str:
     return c.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
 
 
+def tagged(c: x509.Certificate, name: str) -> str:
+    """The common name a certificate of `name` must have: `<name>@<low 64 bits of its serial>`."""
+    return f"{name}@{c.serial_number & (2 ** 64 - 1):016x}"
+
+
 def ext(c: x509.Certificate, kind):
     return c.extensions.get_extension_for_class(kind).value
 
@@ -121,7 +126,7 @@ def test_certificates_have_the_right_names_usages_and_chain(bundle):
                 "dashboard/cert.pem": ("dashboard", {CLIENT}, None)}
     for rel, (name, usages, san) in expected.items():
         c = cert(bundle / rel)
-        assert cn(c) == name, rel
+        assert cn(c) == tagged(c, name), rel
         assert set(ext(c, x509.ExtendedKeyUsage)) == usages, rel
         assert not ext(c, x509.BasicConstraints).ca, rel
         if san is not None:
@@ -185,13 +190,13 @@ def test_add_edge_adds_to_both_places_and_refuses_duplicates_and_bad_ids(tmp_pat
     d = tmp_path / "b"
     secure("init", d, "--edges", "edge-1,edge-2", check=0)
     proc = secure("add-edge", d, "edge-3", check=0)
-    assert "restart the cloud" in proc.stdout and str(d / "edges/edge-3") in proc.stdout
+    assert "no restart needed" in proc.stdout and str(d / "edges/edge-3") in proc.stdout
     for rel in ("ca.pem", "cert.pem", "key.pem", "weights-verify.pem"):
         assert (d / "edges/edge-3" / rel).is_file(), rel
     assert stat.S_IMODE(os.stat(d / "edges/edge-3/key.pem").st_mode) == 0o600
     assert (d / "cloud/edges/edge-3.pem").read_bytes() == (d / "edges/edge-3/cert.pem").read_bytes()
     c = cert(d / "edges/edge-3/cert.pem")
-    assert cn(c) == "edge-3" and set(ext(c, x509.ExtendedKeyUsage)) == {CLIENT}
+    assert cn(c) == tagged(c, "edge-3") and set(ext(c, x509.ExtendedKeyUsage)) == {CLIENT}
     c.verify_directly_issued_by(cert(d / "ca.pem"))
     assert load_identity(str(d / "cloud")).edges == ("edge-1", "edge-2", "edge-3")
     assert load_identity(str(d / "edges/edge-3")).role == "edge"
@@ -324,7 +329,8 @@ def test_load_identity_errors_name_the_file(tmp_path, bundle, other):
     # the cloud: an edge certificate from another CA in its list, a misnamed one, a foreign signing key
     cloud = copy_bundle(bundle / "cloud", tmp_path / "cloud")
     shutil.copy(other / "cloud/edges/edge-1.pem", cloud / "edges/edge-9.pem")
-    with pytest.raises(IdentityError, match=f"{cloud}/edges/edge-9.pem: the certificate's common name is 'edge-1'"):
+    with pytest.raises(IdentityError, match=f"{cloud}/edges/edge-9.pem: the certificate's common name is 'edge-1@[0-9a-f]{{16}}', "
+                       "the file name says 'edge-9'"):
         load_identity(str(cloud))
     os.unlink(cloud / "edges/edge-9.pem")
     os.unlink(cloud / "edges/edge-1.pem")

@@ -47,7 +47,7 @@ def test_loop_follows_the_schedule_and_the_cloud_data_path(tmp_path):
     evals = [r for r in rows if "eval_return" in r]
     assert [r["env_step"] for r in evals] == [40, 80, 120]       # after pretrain, every 40, at the end
     assert all(len(r["eval_returns"]) == 1 for r in evals)
-    train_rows = [r for r in rows if "fps" in r]
+    train_rows = [r for r in rows if r.get("kind") == "stats"]
     assert [r["env_step"] for r in train_rows][:3] == [20, 40, 60]
     assert any("train_return" in r and "loss/model_loss" in r for r in train_rows)
     assert all(np.isfinite(r["loss/model_loss"]) for r in train_rows if "loss/model_loss" in r)
@@ -91,8 +91,8 @@ def test_resume_uses_the_saved_config_and_continues_counters(tmp_path, caplog):
 def test_a_seeded_run_is_reproducible(tmp_path):
     a = single.train(tiny(80), str(tmp_path / "a"), echo=False)
     b = single.train(tiny(80), str(tmp_path / "b"), echo=False)
-    ra = [(r["env_step"], r.get("train_return"), r.get("loss/model_loss")) for r in records(tmp_path / "a") if "fps" in r]
-    rb = [(r["env_step"], r.get("train_return"), r.get("loss/model_loss")) for r in records(tmp_path / "b") if "fps" in r]
+    ra = [(r["env_step"], r.get("train_return"), r.get("loss/model_loss")) for r in records(tmp_path / "a") if r.get("kind") == "stats"]
+    rb = [(r["env_step"], r.get("train_return"), r.get("loss/model_loss")) for r in records(tmp_path / "b") if r.get("kind") == "stats"]
     assert ra == rb and a["last_eval"] == b["last_eval"]
 
 

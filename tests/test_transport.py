@@ -11,8 +11,8 @@ os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 4))")   # several 
 import pytest
 
 from selfdreamer.deploy.relay import Relay, free_port
-from selfdreamer.protocol.transport import (BUSY, FakeNetwork, Request, SessionSpec, Transport,
-                                            TransportError, key_matches)
+from selfdreamer.protocol.testing import FakeNetwork, key_matches
+from selfdreamer.protocol.transport import BUSY, Request, SessionSpec, Transport, TransportError
 
 
 def wait_for(pred, timeout=5.0, step=0.02):
@@ -60,7 +60,7 @@ def test_fake_query_reply_now_and_later():
     threading.Thread(target=answer).start()
     [r] = b.get("k/later", b"y", timeout=3)
     assert r.ok and r.payload == b"done"
-    assert b.counters.snapshot()["bytes_out"] == 2 and a.counters.snapshot()["bytes_in"] == 2
+    assert b.counters()["bytes_out"] == 2 and a.counters()["bytes_in"] == 2
     a.close(), b.close()
 
 
@@ -79,14 +79,14 @@ def test_fake_busy_when_queue_full_and_errors_counted():
     for t in threads:
         t.join()
     assert sorted(r.payload for r in results).count(b"ok") >= 1
-    assert cloud.counters.snapshot()["queue_full"] >= 2
+    assert cloud.counters()["queue_full"] >= 2
 
     def boom(req):
         raise ValueError("bad")
     cloud.serve("boom", boom)
     [r] = edge.get("boom", b"z")
     assert not r.ok and r.payload == b"internal error"
-    assert cloud.counters.snapshot()["handler_errors"] == 1
+    assert cloud.counters()["handler_errors"] == 1
     cloud.close(), edge.close()
 
 
@@ -190,7 +190,7 @@ def test_relay_counts_zenoh_bytes_both_ways():
                 assert wait_for(q.matching, 5)
                 for _ in range(5):
                     assert [r.ok for r in q.get(b"b" * 200_000)] == [True]
-                sent = peer.counters.snapshot()["bytes_out"]
+                sent = peer.counters()["bytes_out"]
             counts = relay.counts()
             assert sent == 1_000_000
             assert sent <= counts["up"] <= sent * 1.05 + 20_000, counts

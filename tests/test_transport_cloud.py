@@ -9,13 +9,14 @@ import pytest
 from selfdreamer.cloud.ingest import IngestService, Rules, canonical_task, ingest_one
 from selfdreamer.cloud.publisher import WeightsPublisher
 from selfdreamer.cloud.store import ChunkStore
+from selfdreamer.cloud.telemetry.schema import named
 from selfdreamer.cloud.workers import WorkerPool
 from selfdreamer.common.config import load_config
 from selfdreamer.common.policy import Policy
 from selfdreamer.common.weights import export_policy, fingerprint
 from selfdreamer.edge.weights import WeightsReceiver
 from selfdreamer.protocol import Ack, EpisodeChunk, PolicyWeights, decode, encode, keys
-from selfdreamer.protocol.transport import FakeNetwork
+from selfdreamer.protocol.testing import FakeNetwork
 
 RUN = "r1"
 
@@ -80,7 +81,7 @@ def test_ingest_service_acks_after_storing(tmp_path, workers):
         assert bad.status == "rejected" and "undecodable" in bad.reason
         big = decode(edge.get(key, b"\x00" * (2 << 20), timeout=10)[0].payload, expect=Ack)
         assert big.status == "rejected" and "oversized" in big.reason
-        c = svc.snapshot()
+        c = named("ingest", svc.counters())
         assert (c["chunks_stored"], c["chunks_duplicate"], c["chunks_rejected"]) == (1, 1, 2)
         assert len(stored) == 1 and stored[0].policy_steps == 8
     finally:
@@ -187,7 +188,7 @@ def test_receiver_keeps_latest_refuses_mismatch_and_swaps_between_steps(model, c
     assert version == 3 and rx.updates == 30
     exported = export_policy(policy, "float16")
     assert all(np.array_equal(exported[k], v) for k, v in export_policy(src, "float16").items())
-    c = rx.snapshot()
+    c = rx.counters()
     assert (c["weights_loaded"], c["weights_refused"], c["weights_bad"], c["weights_stale"], c["swaps"]) == \
         (1, 1, 2, 1, 1)
     # a load in progress never blocks the control loop: current() keeps the old policy meanwhile
@@ -217,7 +218,7 @@ def test_publisher_int8_reaches_the_receiver_dequantized(model):
         got = policy.edge_tensors()[name].detach().numpy()
         want = p.detach().numpy()
         assert np.abs(got - want).max() <= np.abs(want).max() / 127 + 1e-3, name
-    assert rx.snapshot()["weights_refused"] == 0
+    assert rx.counters()["weights_refused"] == 0
 
 
 def test_receiver_fetches_latest_when_joining_late(model):
@@ -233,4 +234,4 @@ def test_receiver_fetches_latest_when_joining_late(model):
         assert wait_for(lambda: rx.current()[1] == 2)
     finally:
         rx.stop()
-    assert rx.snapshot()["weights_bytes"] >= 2 * pub.last_size - 100
+    assert rx.counters()["weights_bytes"] >= 2 * pub.last_size - 100

@@ -11,15 +11,16 @@ import pytest
 import torch
 
 from selfdreamer.cloud.publisher import WeightsPublisher
+from selfdreamer.cloud.telemetry.schema import named
 from selfdreamer.common.config import load_config
 from selfdreamer.common.policy import Policy
-from selfdreamer.common.weights import (delta_error, export_policy, fingerprint, lossless_delta,
-                                        quantized_delta)
+from selfdreamer.common.weights import export_policy, fingerprint
 from selfdreamer.edge import weights as edge_weights
 from selfdreamer.edge.weights import WeightsReceiver
 from selfdreamer.protocol import PolicyDelta, PolicyWeights, WeightsQuery, decode, encode, keys, signing
-from selfdreamer.protocol.delta import apply_delta, pack_nibbles, tensor_digest
-from selfdreamer.protocol.transport import FakeNetwork
+from selfdreamer.protocol.delta import (apply_delta, delta_error, lossless_delta, pack_nibbles, quantized_delta,
+                                       tensor_digest)
+from selfdreamer.protocol.testing import FakeNetwork
 
 from test_protocol import rejects
 
@@ -239,17 +240,17 @@ def test_publisher_sends_a_full_snapshot_then_deltas_and_counts_both(model):
         rx.stop()
     kinds = [type(decode(d)) for d in got if wait_for(lambda: len(got) == 5)]
     assert kinds == [PolicyWeights] + [PolicyDelta] * 4
-    s = pub.stats(1)
+    s = named("publisher", pub.counters(1))
     assert (s["weights_full_publishes"], s["weights_delta_publishes"]) == (1, 4)
     assert s["weights_full_bytes"] == full and s["weights_published_bytes"] == full + s["weights_delta_bytes"]
     assert s["weights_delta_bytes"] == sum(len(d) for d in got[1:])
-    assert rx.snapshot()["weights_delta_loaded"] == 4 and rx.snapshot()["weights_held_version"] == 5
+    assert rx.counters()["weights_delta_loaded"] == 4 and rx.counters()["weights_held_version"] == 5
     want = export_policy(policy, "float16")
     assert all(held_tensors(rx)[k].tobytes() == want[k].tobytes() for k in want)     # bit-exact
     assert all(np.array_equal(p.detach().numpy(), want[k].astype(np.float32))
                for k, p in rx.current()[0].edge_tensors().items())
     off = WeightsPublisher(net.transport("c2"), RUN, "fp", delta="off")
-    assert "weights_delta_bytes" not in off.stats(1)          # the keys metrics.jsonl has always had
+    assert "weights_delta_bytes" not in named("publisher", off.counters(1))          # the keys metrics.jsonl has always had
 
 
 def test_a_wrong_base_is_ignored_and_the_edge_catches_up_from_its_version(model):
@@ -268,9 +269,9 @@ def test_a_wrong_base_is_ignored_and_the_edge_catches_up_from_its_version(model)
         assert wait_for(lambda: rx.current()[1] == 3)                   # then a catch-up delta v1 -> v3
     finally:
         rx.stop()
-    c = rx.snapshot()
+    c = rx.counters()
     assert c["weights_delta_base_miss"] >= 1 and c["weights_delta_loaded"] >= 1, c
-    assert pub.latest_delta >= 1 and pub.stats(1)["weights_latest_delta"] >= 1
+    assert pub.latest_delta >= 1 and named("publisher", pub.counters(1))["weights_latest_delta"] >= 1
     want = export_policy(policy, "float16")
     assert all(held_tensors(rx)[k].tobytes() == want[k].tobytes() for k in want)
     # an edge holding nothing that sees a delta asks for (and gets) a full snapshot
@@ -278,7 +279,7 @@ def test_a_wrong_base_is_ignored_and_the_edge_catches_up_from_its_version(model)
     walk(policy, seed=4)
     pub.publish(policy, 30, 0, live_edges=0)
     assert not fresh.offer(pub._replies.get((3, 4)) or pub._delta_reply(3, 4))
-    assert fresh._ask == -1 and fresh.snapshot()["weights_delta_base_miss"] == 1
+    assert fresh._ask == -1 and fresh.counters()["weights_delta_base_miss"] == 1
     fresh.start()
     try:
         assert wait_for(lambda: fresh.current()[1] == 4)
@@ -313,7 +314,7 @@ def test_latest_answers_by_the_held_version(model):
     [r] = ask(2)
     d = decode(r.payload, expect=PolicyDelta)
     assert (d.base_version, d.version) == (2, 3)
-    assert pub.stats(1)["weights_latest_full"] == 2 and pub.stats(1)["weights_latest_delta"] == 1
+    assert named("publisher", pub.counters(1))["weights_latest_full"] == 2 and named("publisher", pub.counters(1))["weights_latest_delta"] == 1
 
 
 def test_the_broadcast_base_is_the_version_most_edges_hold(model):
@@ -352,7 +353,7 @@ def test_a_checksum_mismatch_falls_back_to_a_full_snapshot(model, caplog):
         finally:
             rx.stop()
     assert "PolicyDelta.checksum" in caplog.text and "asking for a full snapshot" in caplog.text
-    c = rx.snapshot()
+    c = rx.counters()
     assert c["weights_delta_bad"] == 1 and pub.latest_full >= 1, c
     want = export_policy(policy, "float16")
     assert all(held_tensors(rx)[k].tobytes() == want[k].tobytes() for k in want)
@@ -370,7 +371,7 @@ def test_quantized_publisher_keeps_the_edge_within_tolerance_of_the_learner(mode
         walk(policy, scale=3e-4, seed=v)
         sizes.append(pub.publish(policy, v, 0))
         assert pub.last_base == v - 1 and pub._latest is None            # deltas; no full built
-    assert np.mean(sizes) < 0.5 * pub.stats(1)["weights_full_bytes"]
+    assert np.mean(sizes) < 0.5 * named("publisher", pub.counters(1))["weights_full_bytes"]
     # an edge joining now gets a full snapshot of what the others hold, not a fresh export
     late = WeightsReceiver(edge, RUN, lambda: Policy(cfg.model, 6), model[1], edge_id="e3").start()
     try:
@@ -397,7 +398,7 @@ def test_quantized_broadcasts_applied_one_by_one(model):
         handle.close()
         assert type(decode(got[0])) is PolicyDelta and rx.offer(got[0]), v
         assert delta_error(held_tensors(rx), export_policy(policy, "float32"), tol) <= 1.0, v
-    assert rx.snapshot()["weights_delta_loaded"] == 38
+    assert rx.counters()["weights_delta_loaded"] == 38
 
 
 def test_signed_deltas_verify_and_forged_ones_are_refused(model):
@@ -422,9 +423,9 @@ def test_signed_deltas_verify_and_forged_ones_are_refused(model):
     flipped[-100] ^= 1
     for bad in (unsigned, forged, bytes(flipped), signed[:-1]):
         assert not rx.offer(bad)
-    assert rx.snapshot()["weights_rejected_signature"] == 4 and rx.current()[1] == 1
+    assert rx.counters()["weights_rejected_signature"] == 4 and rx.current()[1] == 1
     assert rx.offer(signed) and rx.current()[1] == 2
-    assert not rx.offer(signed) and rx.snapshot()["weights_stale"] == 1    # versions only go up
+    assert not rx.offer(signed) and rx.counters()["weights_stale"] == 1    # versions only go up
     with rejects("flags", "signed already"):
         signer.sign(signed)
 
@@ -447,7 +448,7 @@ def test_a_full_disk_under_the_version_record_logs_once_and_is_retried(model, tm
         assert not rx.offer(msg(2))                                     # and still only goes up
         errors = [r for r in caplog.records if r.levelno == logging.ERROR]
         assert len(errors) == 1 and str(state) in errors[0].getMessage() and "No space" in errors[0].getMessage()
-        assert rx.snapshot()["weights_record_failures"] == 3 and not state.exists()
+        assert rx.counters()["weights_record_failures"] == 3 and not state.exists()
         monkeypatch.setattr(edge_weights, "atomic_write", real)
         rx._record_floor()                                              # the fetch loop's retry
     assert json.loads(state.read_text()) == {"run_id": RUN, "version": 3}

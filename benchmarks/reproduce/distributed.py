@@ -24,12 +24,13 @@ import sys
 import threading
 import time
 
+from selfdreamer.benchmarks.children import Children, sets
 from selfdreamer.common.config import load_config
 from selfdreamer.common.metrics import read_metrics
 from selfdreamer.deploy.relay import free_port
 
+from .options import Options
 from .plan import Run
-from .runner import Children, Options, sets
 
 RUN_ID = "reproduce"
 SERVING = "cloud serving run"            # the cloud's log line once its router and learner are up
@@ -98,7 +99,7 @@ def run_distributed(run: Run, path: str, opts: Options, children: Children, port
     for _ in range(3):
         port = ports.take()
         offset = _size(log_path)
-        cloud = children.spawn([sys.executable, "-m", "selfdreamer.cloud.cli", "--listen", f"tcp/127.0.0.1:{port}",
+        cloud = children.start([sys.executable, "-m", "selfdreamer.cloud.cli", "--listen", f"tcp/127.0.0.1:{port}",
                                 "--logdir", cloud_dir, *device, *common, *cloud_sets,
                                 "--set", f"train.steps={run.env_steps}"],
                                log_path, f"selfdreamer-cloud on port {port}")
@@ -141,7 +142,7 @@ def run_distributed(run: Run, path: str, opts: Options, children: Children, port
                 restarts += 1
                 _save_json(starts_path, {"starts": starts})
                 for i in range(1, opts.edges + 1):
-                    edges[i] = children.spawn(
+                    edges[i] = children.start(
                         [sys.executable, "-m", "selfdreamer.edge.cli", "--server", f"tcp/127.0.0.1:{port}",
                          "--edge-id", f"edge-{i}", "--seed", str(run.seed * 10_000 + starts * 100 + i),
                          "--mask-period", str(run.period), "--episodes", str(per_edge),
@@ -150,7 +151,7 @@ def run_distributed(run: Run, path: str, opts: Options, children: Children, port
         time.sleep(0.5)
     for proc in edges.values():
         children.stop(proc, grace_s=30)
-    rc = children.stop(cloud) if failed is not None else children.wait(cloud)
+    rc = children.stop(cloud, grace_s=60) if failed is not None else children.wait(cloud)
     if children.stopping.is_set():
         return 130, None
     if failed is not None:
@@ -164,7 +165,7 @@ def final_eval(path: str, cloud_dir: str, opts: Options, children: Children) -> 
     out = os.path.join(path, "final_eval.json")
     cmd = [sys.executable, "-m", "selfdreamer.benchmarks.reproduce.final_eval", cloud_dir, out]
     cmd += ["--device", opts.device] if opts.device else []
-    rc = children.wait(children.spawn(cmd, os.path.join(path, "final_eval.log"), "final evaluation"))
+    rc = children.wait(children.start(cmd, os.path.join(path, "final_eval.log"), "final evaluation"))
     if rc != 0:
         return rc, None
     return 0, int(_load_json(out, {"env_step": 0})["env_step"])

@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
 
-    from selfdreamer.cloud.agent import Learner
+    from selfdreamer.cloud.learn import Learner
     from selfdreamer.cloud.checkpoint import load_run
     from selfdreamer.common.config import load_config
     from selfdreamer.deploy.single import EDGE_ID, LearnerWeights, eval_seed, evaluate

@@ -8,9 +8,9 @@ Before starting, a run is "done" (done.json with at least this budget and the sa
 saved config; a larger --env-steps extends it) or "new".
 
 Single-process mode runs `selfdreamer-train` with the run folder as its --logdir; distributed mode
-is in distributed.py. Children stay in our process group, so a Ctrl-C in the terminal reaches them
-too (each checkpoints or stops as it does on its own); `Children.interrupt()` does the same for a
-signal sent to this process alone.
+is in distributed.py. Children stay in our process group (options.run_children), so a Ctrl-C in
+the terminal reaches them too (each checkpoints or stops as it does on its own);
+`Children.interrupt()` does the same for a signal sent to this process alone.
 """
 from __future__ import annotations
 
@@ -19,27 +19,18 @@ import dataclasses
 import datetime
 import json
 import os
-import signal
-import subprocess
 import sys
-import threading
 import time
 
+from selfdreamer.benchmarks.children import Children, sets
 from selfdreamer.common.metrics import read_metrics
 
+from .distributed import Ports, run_distributed
+from .options import Options, run_children
 from .plan import Run
 
 DONE = "done.json"
 LOG = "run.log"
-
-
-@dataclasses.dataclass(frozen=True)
-class Options:
-    """How runs are executed (not what they learn)."""
-    out: str
-    mode: str = "single"                 # "single" or "distributed"
-    device: str | None = None            # train.device (None: the config's, cpu)
-    edges: int = 1                       # distributed: edges per run
 
 
 def folder(run: Run, opts: Options) -> str:
@@ -74,61 +65,6 @@ def write_done(path: str, run: Run, opts: Options, env_steps: int, wall_s: float
     os.replace(tmp, os.path.join(path, DONE))
 
 
-def child_env() -> dict:
-    env = dict(os.environ)
-    env.setdefault("MUJOCO_GL", "egl")       # headless rendering, as every other program here
-    env["PYTHONUNBUFFERED"] = "1"            # the log file shows progress as it happens
-    return env
-
-
-def sets(items) -> list[str]:
-    return [a for item in items for a in ("--set", item)]
-
-
-class Children:
-    """The live subprocesses of every job, so that a stop reaches all of them."""
-
-    def __init__(self):
-        self._live: set[subprocess.Popen] = set()
-        self._lock = threading.Lock()
-        self.stopping = threading.Event()
-
-    def spawn(self, cmd: list[str], log_path: str, title: str) -> subprocess.Popen:
-        with open(log_path, "a") as log:
-            log.write(f"\n=== {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M:%S} {title}: "
-                      f"{' '.join(cmd)}\n")
-            log.flush()
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    env=child_env())
-        with self._lock:
-            self._live.add(proc)
-        return proc
-
-    def wait(self, proc: subprocess.Popen, timeout: float | None = None) -> int:
-        rc = proc.wait(timeout)
-        with self._lock:
-            self._live.discard(proc)
-        return rc
-
-    def stop(self, proc: subprocess.Popen, grace_s: float = 60.0) -> int:
-        """SIGINT (each program's clean stop), then SIGKILL after grace_s."""
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        return self.wait(proc)
-
-    def interrupt(self) -> None:
-        self.stopping.set()
-        with self._lock:
-            live = list(self._live)
-        for proc in live:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-
-
 def single_command(run: Run, path: str, device: str | None) -> list[str]:
     cmd = [sys.executable, "-m", "selfdreamer.deploy.single", "--logdir", path, "--preset", run.preset,
            "--task", run.task, "--algo", run.algo, "--mask-period", str(run.period), "--seed", str(run.seed),
@@ -146,7 +82,7 @@ def run_single(run: Run, opts: Options, children: Children) -> tuple[int, int | 
     """(exit status, env steps reached) of `selfdreamer-train` on the run's folder."""
     path = folder(run, opts)
     os.makedirs(path, exist_ok=True)
-    proc = children.spawn(single_command(run, path, opts.device), os.path.join(path, LOG), "selfdreamer-train")
+    proc = children.start(single_command(run, path, opts.device), os.path.join(path, LOG), "selfdreamer-train")
     rc = children.wait(proc)
     summary = last_summary(path) if rc == 0 else None
     return rc, (None if summary is None else int(summary["env_step"]))
@@ -174,7 +110,6 @@ def execute(run: Run, opts: Options, children: Children, ports=None) -> Outcome:
     if opts.mode == "single":
         rc, env_steps = run_single(run, opts, children)
     else:
-        from .distributed import run_distributed
         rc, env_steps = run_distributed(run, folder(run, opts), opts, children, ports)
     wall = time.monotonic() - start
     if rc == 0 and env_steps is not None and env_steps >= run.env_steps:
@@ -194,11 +129,8 @@ def log_tail(run: Run, opts: Options, lines: int = 8) -> str:
 
 def run_all(runs: list[Run], opts: Options, jobs: int, say=print) -> list[Outcome]:
     """Every run, `jobs` at a time, in order; says one line as each starts, is skipped, or ends."""
-    children, outcomes = Children(), []
-    ports = None
-    if opts.mode == "distributed":
-        from .distributed import Ports
-        ports = Ports()
+    children, outcomes = run_children(), []
+    ports = Ports() if opts.mode == "distributed" else None
     total = len(runs)
 
     def job(i: int, run: Run) -> Outcome:

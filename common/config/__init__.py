@@ -10,13 +10,13 @@ from .schema import (
     BehaviorConfig,
     CloudConfig,
     Config,
-    ConfigError,
     EdgeConfig,
     EnvConfig,
     ModelConfig,
     TrainConfig,
     TransportConfig,
 )
+from .errors import ConfigError
 from .load import config_from_dict, config_to_dict, load_config, replace_path, save_config
 from .presets import DEFAULT_PRESET, PRESETS
 from .validate import check_device, validate

@@ -1,12 +1,13 @@
 """The learning algorithm: which method, its losses, and the optimisers."""
 from dataclasses import dataclass, field
 
+from .errors import ConfigError
+
 ALGOS = ("selfdreamer", "dreamerpro", "dreamer", "tpc")
 ACT_REDUCTIONS = ("mean", "sum")
 
 
 def _refuse(key: str, message: str):
-    from .schema import ConfigError            # schema imports this module
     raise ConfigError(f"{key}: {message}")
 
 
@@ -25,13 +26,13 @@ class ProtoConfig:                     # DreamerPro's SwAV-style prototypes (ref
 
 @dataclass(frozen=True)
 class ActConfig:                       # SelfDreamer's action-transition dual prototypes (Eqs. 3-6)
-    num_prototypes: int = 16           # k (the paper does not give it; see cloud/losses/README.md)
+    num_prototypes: int = 16           # k (the paper does not give it; see cloud/learn/losses/README.md)
     scale_action: float = 1.0          # weight of -J_A
     scale_transition: float = 1.0      # weight of -J_T
     lr: float = 0.0                    # Adam lr of both prototype sets; 0 = optim.model_lr
     # "mean": each sum of Eqs. 4 and 6 divided by its number of terms (O(1), like the KL and reward
     # means); "sum": the paper's literal sums, e.g. J_T's world-model term N = 2B(T-1) = 5000 times
-    # its mean at the paper's batch (cloud/losses/README.md; selfdreamer-bench loss-scale)
+    # its mean at the paper's batch (cloud/learn/losses/README.md; selfdreamer-bench loss-scale)
     reduction: str = "mean"
 
     def __post_init__(self):

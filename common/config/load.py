@@ -11,13 +11,16 @@ from typing import Any, Iterable
 import yaml
 
 from .agent import AgentConfig
+from .errors import ConfigError
 from .presets import ALGO_PRESETS, DEFAULT_PRESET, PRESETS
-from .schema import Config, ConfigError
+from .schema import Config
 from .validate import validate
 
 
 def _coerce(value: Any, typ: Any, key: str) -> Any:
     origin = typing.get_origin(typ)
+    if hasattr(typ, "coerce"):            # a type that reads its own values (train.py CompileMode)
+        return typ.coerce(value, key)
     if dataclasses.is_dataclass(typ):
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a mapping, got {value!r}")

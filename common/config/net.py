@@ -28,7 +28,7 @@ class EdgeConfig:
     edge_id: str = ""                          # empty: edge-<hostname>
     server: str = "tcp/127.0.0.1:7447"
     episodes: int = 0                          # 0: run until stopped
-    outbox: str = ""                           # empty: <tmp>/selfdreamer-outbox-<run_id>-<edge_id>
+    outbox: str = ""                           # empty: $XDG_DATA_HOME/selfdreamer/outbox/<run_id>/<edge_id> (edge/outbox.py)
     outbox_max_bytes: int = 512 << 20          # upper bound: the outbox uses min(this, what its disk holds at start)
     chunk_steps: int = 501                     # steps per chunk (an episode has 501 with the reset)
     in_flight: int = 4
@@ -39,6 +39,8 @@ class EdgeConfig:
     deadline_s: float = 0.0                    # stop after this long (0 = none); with --episodes, fail
     step_hz: float = 0.0                       # pace policy steps like a real device (0 = as fast as possible)
     max_cloud_lag: int = 0                     # pause between episodes while the learner owes more updates (0 = off)
+    nice: int = 0                              # selfdreamer-edge raises its niceness by this (0-19) at start: on a
+                                               # machine shared with the learner, the edges yield the cores to it
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,12 @@ class CloudConfig:
     edge_max_in_flight: int = 8                # per edge: queries accepted, unanswered (0 = no limit); beyond: `busy`
     edge_bytes_per_s: float = 0.0              # per edge: token bucket over chunk bytes (0 = no limit); beyond: `busy`
     edge_burst_bytes: int = 64 << 20           # per edge: the bucket's size (2 x max_chunk_bytes)
+    # per edge: episodes a second an honest edge can send (cloud/fairness.py edge_rate): bounds its policy
+    # steps and (unless edge_bytes_per_s > 0) its bytes; "auto" = 1, "off" = only edge_bytes_per_s
+    edge_rate: str = "auto"
+    # weights/latest: at most one full snapshot per querying edge every this many seconds (deltas and
+    # `current` answers are not limited); 0 = no limit (cloud/publisher.py)
+    latest_full_every_s: float = 10.0
     edge_table_size: int = 4096                # edges those limits track; when full, the least recent idle one goes
     prefetch: int = 2                          # training batches prepared ahead of the learner (per batch worker)
     batch_workers: int = 1                     # with workers > 0: processes that hold the replay and build batches

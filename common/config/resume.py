@@ -24,12 +24,13 @@ import yaml
 
 from .load import config_to_dict, load_config, read_yaml, save_config
 from ..runlock import LOCK             # a folder holding only the run lock is empty
-from .schema import Config, ConfigError
+from .errors import ConfigError
+from .schema import Config
 
 log = logging.getLogger(__name__)
 CONFIG, HISTORY = "config.yaml", "config-history.yaml"
 # what a resumed run may change: where and how long it runs, not what it learns
-RESUMABLE = ("train.steps", "train.device", "train.threads", "train.precision", "train.compile",
+RESUMABLE = ("train.steps", "train.device", "train.threads", "train.precision", "train.compile", "train.cuda_graphs",
              "train.log_every", "train.checkpoint_every", "train.eval_every", "train.eval_eps",
              "train.replay_capacity", "train.replay_compressed", "cloud.*", "edge.*", "transport.*")
 FIXED = ("transport.run_id",)          # the store's chunks carry it

@@ -8,10 +8,6 @@ from .net import CloudConfig, EdgeConfig, TransportConfig
 from .train import TrainConfig
 
 
-class ConfigError(ValueError):
-    """A configuration value or key is wrong; the message names the dotted key."""
-
-
 @dataclass(frozen=True)
 class Config:
     preset: str = "paper"
@@ -24,5 +20,5 @@ class Config:
     cloud: CloudConfig = field(default_factory=CloudConfig)
 
 
-__all__ = ["AgentConfig", "BehaviorConfig", "CloudConfig", "Config", "ConfigError", "EdgeConfig",
+__all__ = ["AgentConfig", "BehaviorConfig", "CloudConfig", "Config", "EdgeConfig",
            "EnvConfig", "ModelConfig", "TrainConfig", "TransportConfig"]

@@ -23,7 +23,7 @@ from __future__ import annotations
 import difflib
 import re
 
-from .schema import ConfigError
+from .errors import ConfigError
 
 GYM_PREFIX = "gym:"
 GYM_WIRE_PREFIX = "gym."

@@ -10,6 +10,23 @@ turns it into AUTO or an int."""
 from dataclasses import dataclass
 
 AUTO = "auto"
+COMPILE_MODES = ("off", "scan", "step")
+_COMPILE_ALIASES = {"true": "scan", "false": "off", "on": "scan", "yes": "scan", "no": "off"}
+
+
+class CompileMode(str):
+    """train.compile's type: one of COMPILE_MODES, with the old boolean setting (YAML true/false,
+    "on"/"off") read as scan/off, so configs saved before the modes existed still load."""
+
+    @staticmethod
+    def coerce(value, key: str) -> str:
+        from .errors import ConfigError
+        text = str(value).strip().lower() if isinstance(value, (str, bool)) else None
+        mode = _COMPILE_ALIASES.get(text, text)
+        if mode not in COMPILE_MODES:
+            raise ConfigError(f"{key}: {value!r} is not a choice (allowed: {', '.join(COMPILE_MODES)}; "
+                              "true and false mean scan and off)")
+        return mode
 
 
 @dataclass(frozen=True)
@@ -25,8 +42,11 @@ class TrainConfig:
     eval_eps: int = 10
     log_every: int = 10_000
     checkpoint_every: int = 1000       # updates
-    precision: str = "32"              # "32" or "bf16" (CUDA)
-    compile: bool = False              # torch.compile on CUDA
+    precision: str = "32"              # "32" or "bf16": bf16 autocast of the networks (CUDA only)
+    # off | scan (torch.compile of the RSSM scan and imagination loops) | step (each of the update's
+    # two gradient computations compiled whole, forward + backward); true/false: scan/off
+    compile: CompileMode = "off"
+    cuda_graphs: bool = False          # CUDA: capture the update's gradient computations, replay them
     device: str = "cpu"
     seed: int = 0
     threads: int = 0                   # torch CPU threads; 0 = torch's default
@@ -35,6 +55,9 @@ class TrainConfig:
     replay_capacity: str = AUTO
     replay_compressed: bool = True     # keep frames as the wire's zstd bytes, decode them when sampling
     eval_seed: int = 1_000_000         # eval envs are seeded from this, the edge id and the eval (fresh episodes each time)
+    # the most of a batch one edge's data may be, in expectation (cloud/replay.py): "auto" = twice an
+    # equal share among the edges that sent data recently with transport.secure, else 1 (proportional)
+    max_edge_share: str = AUTO
     eval_full: bool = False            # also play each eval's episodes with every frame kept (P=1): eval_return_full
 
 

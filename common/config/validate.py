@@ -11,10 +11,11 @@ import math
 import re
 
 from .agent import ALGOS
+from .errors import ConfigError
 from .net import WEIGHT_DELTAS, parse_min_free_bytes
-from .schema import Config, ConfigError
+from .schema import Config
 from .tasks import check_task
-from .train import parse_replay_capacity
+from .train import COMPILE_MODES, parse_replay_capacity
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu", "none")     # common/layers.py implements exactly these
 POSTERIORS = ("full", "embed")
@@ -48,8 +49,8 @@ _GE0 = [
     "agent.behavior.actor_ent", "model.actor.init_std", "agent.optim.model_lr", "agent.optim.actor_lr",
     "agent.optim.critic_lr", "edge.episodes", "edge.deadline_s", "edge.step_hz",
     "edge.max_cloud_lag", "cloud.workers", "cloud.batch_workers", "cloud.train_ratio",
-    "cloud.checkpoint_every_s", "cloud.deadline_s", "cloud.edge_max_in_flight", "cloud.edge_bytes_per_s",
-    "cloud.edge_burst_bytes",
+    "cloud.checkpoint_every_s", "cloud.deadline_s", "cloud.edge_max_in_flight",
+    "cloud.edge_burst_bytes", "cloud.latest_full_every_s", "cloud.edge_bytes_per_s",
 ]
 _GT0 = [
     "model.rssm.min_std", "model.actor.min_std", "model.actor.mean_scale", "agent.proto.temperature",
@@ -108,6 +109,7 @@ def validate(cfg: Config) -> None:
         _number(key, get(cfg, key), 0, 1, low_ok=False)
     _number("train.length", cfg.train.length, 2, math.inf)
     _number("env.mask_period", cfg.env.mask_period, 1, MAX_PERIOD)
+    _number("edge.nice", cfg.edge.nice, 0, 19)
     try:
         parse_min_free_bytes(cfg.cloud.min_free_bytes)
     except ValueError as exc:
@@ -116,6 +118,28 @@ def validate(cfg: Config) -> None:
     for i, period in enumerate(cfg.cloud.accept_periods):
         _number(f"cloud.accept_periods[{i}]", period, 1, MAX_PERIOD)
     _number("env.camera", cfg.env.camera, -1, math.inf)
+    bounds = cfg.env.return_bounds
+    if bounds and (len(bounds) != 2 or not all(math.isfinite(b) for b in bounds) or bounds[0] >= bounds[1]):
+        raise ConfigError(f"env.return_bounds: {list(bounds)} is not a range (allowed: [] = auto, or "
+                          "[low, high] with finite low < high)")
+    share = cfg.train.max_edge_share
+    if not (isinstance(share, str) and share.strip().lower() == "auto"):
+        try:
+            value = float(share)
+        except (TypeError, ValueError):
+            value = math.nan
+        if not (0 < value <= 1):
+            raise ConfigError(f"train.max_edge_share: {share!r} is not a share (allowed: auto = twice an equal "
+                              "share with transport.secure, else 1; or a number in (0, 1])")
+    rate = str(cfg.cloud.edge_rate).strip().lower()
+    if rate not in ("auto", "off"):
+        try:
+            value = float(rate)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"cloud.edge_rate: {cfg.cloud.edge_rate!r} is not a rate (allowed: auto = one "
+                              "episode a second per edge, off = only cloud.edge_bytes_per_s, or episodes a second > 0)")
     _number("transport.max_message_bytes", cfg.transport.max_message_bytes, 1 << 16, math.inf)
     _number("transport.tx_queue_data", cfg.transport.tx_queue_data, 1, 16)
     largest = largest_chunk_bytes(cfg)
@@ -145,6 +169,10 @@ def validate(cfg: Config) -> None:
                           f"{cfg.agent.proto.warm_up} (the prototype losses drop the first warm_up steps)")
     _choice("env.render", cfg.env.render, RENDERS)
     _choice("train.precision", cfg.train.precision, PRECISIONS)
+    _choice("train.compile", cfg.train.compile, COMPILE_MODES)
+    if cfg.train.cuda_graphs and not cfg.train.device.startswith("cuda"):
+        raise ConfigError(f"train.cuda_graphs: true with train.device {cfg.train.device!r} (allowed: true only "
+                          "with a cuda device; CUDA graphs capture GPU work)")
     try:
         parse_replay_capacity(cfg.train.replay_capacity)
     except ValueError as exc:

@@ -88,10 +88,21 @@ class CloudTrack:
     eval_full_curve: dict = field(default_factory=dict)   # train.eval_full: env_step -> [env_step, mean]
 
 
+MAX_EDGES = 256          # edges tracked at once (rows of the edge table)
+MAX_RETURNS = 2000       # return rows kept per edge (the newest by env step)
+
+
 class RunState:
-    def __init__(self, run: str, max_points: int = 600, clock=time.monotonic, wall=time.time):
+    """`max_edges` bounds the edge table: a new edge past it takes the place of the one heard from
+    least recently among those whose liveliness token is gone, or is not listed (counted in
+    `edges_dropped`) while every tracked edge is alive. `max_returns` bounds each edge's return rows."""
+
+    def __init__(self, run: str, max_points: int = 600, clock=time.monotonic, wall=time.time,
+                 max_edges: int = MAX_EDGES, max_returns: int = MAX_RETURNS):
         self.run = run
         self.max_points = max_points
+        self.max_edges, self.max_returns = max_edges, max_returns
+        self.edges_dropped = 0
         self.clock, self.wall = clock, wall
         self.t0: float | None = None
         self.wall0: float | None = None      # UNIX time at t0
@@ -121,7 +132,9 @@ class RunState:
         with self._lock:
             x = self._now()
             self.messages += 1
-            e = self.edges.setdefault(msg.edge_id, EdgeTrack(msg.edge_id))
+            e = self._track(msg.edge_id)
+            if e is None:
+                return
             prev, dt = e.counters, _dt(e.last_sent, msg.time)
             counters = {k: float(v) for k, v in msg.counters.items()}
             for name in EDGE_BYTES:
@@ -141,9 +154,26 @@ class RunState:
             for row in msg.returns:
                 step, ret, version, is_eval = (float(v) for v in row)
                 e.returns[(step, ret, version, is_eval)] = [step, _round(ret), version, is_eval]
+            if len(e.returns) > self.max_returns:       # the newest rows by env step
+                e.returns = dict(sorted(e.returns.items())[-self.max_returns:])
             e.counters, e.last_sent, e.last_seen = counters, msg.time, x
             e.alive = True                  # a report is a sign of life, whatever liveliness said last
             self.note = ""
+
+    def _track(self, edge_id: str, alive: bool = False) -> EdgeTrack | None:
+        """The edge's track, made if new and there is room (see the class docstring)."""
+        if edge_id in self.edges:
+            return self.edges[edge_id]
+        if len(self.edges) >= self.max_edges:
+            gone = [e for e in self.edges.values() if not e.alive]
+            if not gone:
+                self.edges_dropped += 1
+                return None
+            oldest = min(gone, key=lambda e: e.last_seen)
+            del self.edges[oldest.edge_id]
+            self.alive.pop(oldest.edge_id, None)
+        track = self.edges[edge_id] = EdgeTrack(edge_id, alive=alive)
+        return track
 
     def on_cloud(self, msg) -> None:
         with self._lock:
@@ -216,13 +246,16 @@ class RunState:
     def on_alive(self, who: str, alive: bool) -> None:
         with self._lock:
             self._now()
-            self.alive[who] = alive
             if who == "cloud":
                 self.cloud.alive = alive
             elif who in self.edges:
                 self.edges[who].alive = alive
             elif alive and not who.startswith(("dashboard", "launch")):
-                self.edges[who] = EdgeTrack(who, alive=True)
+                if self._track(who, alive=True) is None:
+                    return
+            elif who not in self.alive and len(self.alive) >= 2 * self.max_edges:
+                return                       # the alive table stays bounded too
+            self.alive[who] = alive
 
     def set_connected(self, connected: bool, note: str = "") -> None:
         with self._lock:
@@ -259,7 +292,7 @@ class RunState:
             "eval_return": evals[-1][1] if evals else None,
             "eval_return_std": evals[-1][2] if evals else None,
             "edges_alive": sum(1 for e in self.edges.values() if e.alive),
-            "edges_known": len(self.edges), "cloud_alive": self.cloud.alive,
+            "edges_known": len(self.edges), "edges_dropped": self.edges_dropped, "cloud_alive": self.cloud.alive,
             # the cloud's disk (cloud.min_free_bytes): storage_full 1 while ingest answers busy for space
             "storage_full": bool(c["storage_full"]) if "storage_full" in c else None,
             "storage_free_bytes": free if free is not None and free >= 0 else None,    # -1: not measured yet

@@ -2,18 +2,27 @@
 
     created = init_bundle("secrets", ["edge-1", "edge-2"], hosts=["cloud.lan", "10.0.0.5"])
     created = add_edge("secrets", "edge-3")
+    changed = revoke("secrets", "edge-2")  # revoked.json everywhere; the bundle moved to secrets/revoked/
+    changed = rotate_weights_key("secrets")
     report = inspect("secrets")            # rows for `show`
 
 The layout (see `selfdreamer.common.identity` for what each process reads):
 
     DIR/ca.pem, DIR/ca.key                       the CA (the key never leaves the operator's machine)
-    DIR/cloud/{ca,cert,key}.pem                  CN "cloud": serverAuth + clientAuth, SAN = hosts
+    DIR/cloud/{ca,cert,key}.pem                  CN "cloud@<tag>": serverAuth + clientAuth, SAN = hosts
     DIR/cloud/weights-signing.pem                Ed25519 private key (PKCS8 PEM)
     DIR/cloud/weights-verify.pem                 Ed25519 public key (SubjectPublicKeyInfo PEM)
     DIR/cloud/edges/<id>.pem                     every edge's certificate: the cloud's list of edges
     DIR/cloud/readers/dashboard.pem              the dashboard's certificate
-    DIR/edges/<id>/{ca,cert,key,weights-verify}.pem   CN <id>, clientAuth, SAN DNS:<id>
-    DIR/dashboard/{ca,cert,key}.pem              CN "dashboard", clientAuth: the read-only identity
+    DIR/cloud/revoked.json                       the revocation list (after the first revoke)
+    DIR/edges/<id>/{ca,cert,key,weights-verify}.pem   CN "<id>@<tag>", clientAuth, SAN DNS:<id>
+    DIR/dashboard/{ca,cert,key}.pem              CN "dashboard@<tag>", clientAuth: the read-only identity
+    DIR/revoked/<id>-<tag>/                      a revoked edge's folder, moved out of the way
+
+The tag is the low 64 bits of the certificate's serial number (random), so every certificate has
+its own common name and the router's access control names exactly the pinned ones
+(common/identity.py). `revoke` adds the certificates of an id to revoked.json, writes that file
+into every identity folder and moves the id's folder aside, so that `add-edge` can issue it anew.
 
 TLS keys are EC P-256 (ECDSA-SHA256 signatures, which zenoh's rustls accepts), stored as
 unencrypted PKCS8 PEM. Every file is created exclusively and atomically (a temporary file with its
@@ -39,8 +48,10 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from selfdreamer.common.identity import (IdentityError, read_bytes, read_cert, read_private_key,  # noqa: F401
-                                        read_public_key)
+from selfdreamer.common import revocation
+from selfdreamer.common.identity import (MAX_NAME_LEN, IdentityError, issued_name, read_bytes, read_cert,
+                                        read_private_key, read_public_key, split_name)
+from selfdreamer.common.revocation import RevocationError, Revocations
 from selfdreamer.protocol.errors import ProtocolError
 from selfdreamer.protocol.keys import check_id
 
@@ -74,6 +85,9 @@ def check_edge_id(value: str) -> str:
         raise PkiError(str(exc)) from None
     if value.lower() in RESERVED:
         raise PkiError(f"edge_id: {value!r} is reserved (the names {', '.join(RESERVED)} are taken)")
+    if len(value) > MAX_NAME_LEN:
+        raise PkiError(f"edge_id: length {len(value)}: at most {MAX_NAME_LEN} characters fit in a certificate's "
+                       f"common name beside its tag: {value[:20]!r}...")
     return value
 
 
@@ -244,19 +258,22 @@ def make_ca(days: int, now: dt.datetime | None = None):
     return key, cert
 
 
-def issue(ca_key, ca_cert: x509.Certificate, cn: str, *, san: list[x509.GeneralName],
+def issue(ca_key, ca_cert: x509.Certificate, name: str, *, san: list[x509.GeneralName],
           server: bool, days: int, now: dt.datetime | None = None):
-    """A fresh P-256 key and its leaf certificate (clientAuth, plus serverAuth if `server`).
+    """A fresh P-256 key and its leaf certificate (clientAuth, plus serverAuth if `server`), with
+    the common name `<name>@<tag>` of its serial number.
 
     The certificate never outlives the CA (a chain breaks when its CA expires anyway)."""
     now = now or _now()
+    serial = x509.random_serial_number()
+    cn = issued_name(name, serial)
     key = ec.generate_private_key(ec.SECP256R1())
     pub = key.public_key()
     not_after = min(now + dt.timedelta(days=days), ca_cert.not_valid_after_utc)
     usages = ([ExtendedKeyUsageOID.SERVER_AUTH] if server else []) + [ExtendedKeyUsageOID.CLIENT_AUTH]
     cert = (x509.CertificateBuilder()
             .subject_name(_name(cn)).issuer_name(ca_cert.subject).public_key(pub)
-            .serial_number(x509.random_serial_number())
+            .serial_number(serial)
             .not_valid_before(now - dt.timedelta(hours=1)).not_valid_after(not_after)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
@@ -368,7 +385,8 @@ def add_edge(folder: str, edge: str, days: int = DEFAULT_DAYS,
     bundle, public = _edge_files(folder, edge)
     for path in (bundle, public):
         if os.path.lexists(path):
-            raise PkiError(f"{path} exists; edge {edge!r} is already in the bundle")
+            raise PkiError(f"{path} exists; edge {edge!r} is already in the bundle (to replace its "
+                           f"certificate: selfdreamer-secure revoke {folder} {edge}, then add-edge)")
     ca_path, key_path = os.path.join(folder, CA_PEM), os.path.join(folder, CA_KEY)
     ca_pem = read_bytes(ca_path, " (add-edge needs the CA that init made)")
     ca_cert = read_cert(ca_path)
@@ -386,9 +404,148 @@ def add_edge(folder: str, edge: str, days: int = DEFAULT_DAYS,
         raise PkiError(f"{verify_path}: not an Ed25519 public key")
     if not os.path.isdir(os.path.join(folder, CLOUD)):
         raise PkiError(f"{os.path.join(folder, CLOUD)}: no such folder")
+    revoked = _read_list(folder)
+    if revoked.weights_key(verify) is not None:
+        raise PkiError(f"{verify_path}: the weights key is revoked; finish its replacement first "
+                       f"(selfdreamer-secure revoke {folder} --weights-key)")
     make_folder(os.path.join(folder, CLOUD, "edges"), exist_ok=True)
     make_folder(os.path.join(folder, "edges"), exist_ok=True)
-    return _issue_edge(folder, edge, ca_key, ca_cert, ca_pem, public_pem(verify), days, now)
+    created = _issue_edge(folder, edge, ca_key, ca_cert, ca_pem, public_pem(verify), days, now)
+    if len(revoked):                       # the new robot knows what is revoked, as the others do
+        bundle_list = os.path.join(bundle, revocation.FILE)
+        _save(revoked, bundle_list)
+        created.append(bundle_list)
+    return created
+
+
+# -- revoke ----------------------------------------------------------------------------------------------
+
+def list_path(folder: str) -> str:
+    """The operator's copy of the revocation list: DIR/cloud/revoked.json."""
+    return os.path.join(folder, CLOUD, revocation.FILE)
+
+
+def _read_list(folder: str) -> Revocations:
+    try:
+        return revocation.load(list_path(folder))
+    except RevocationError as exc:
+        raise PkiError(str(exc)) from None
+
+
+def _save(revoked: Revocations, path: str) -> None:
+    try:
+        revocation.save(revoked, path)
+    except RevocationError as exc:
+        raise PkiError(str(exc)) from None
+
+
+def _identity_folders(folder: str) -> list[str]:
+    """Every identity folder of the bundle but the cloud's: where copies of the list go."""
+    out = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(glob.escape(folder), "edges", "*", CERT)))
+    if os.path.isfile(os.path.join(folder, DASHBOARD, CERT)):
+        out.append(os.path.join(folder, DASHBOARD))
+    return out
+
+
+def _publish(folder: str, revoked: Revocations) -> list[str]:
+    """The list into DIR/cloud first (what the cloud and routers apply), then every other folder."""
+    written = [list_path(folder)]
+    _save(revoked, written[0])
+    for bundle in _identity_folders(folder):
+        path = os.path.join(bundle, revocation.FILE)
+        _save(revoked, path)
+        written.append(path)
+    return written
+
+
+def revoke(folder: str, edge: str, reason: str = "") -> tuple[list[dict], list[str]]:
+    """Revoke every certificate the bundle holds for `edge` (the cloud's pinned copy and the edge's
+    own, if they differ); -> (the new entries, the files written or moved).
+
+    The list is written (DIR/cloud/revoked.json, then a copy in every identity folder) before
+    anything is moved: DIR/edges/<id>/ goes to DIR/revoked/<id>-<tag>/ and DIR/cloud/edges/<id>.pem
+    is removed (its entry in the list keeps its fingerprint), so `add-edge` can issue the id anew."""
+    if edge.lower() in RESERVED:
+        raise PkiError(f"revoke: {edge!r} is not an edge; only edge identities can be revoked (the cloud's and "
+                       "the dashboard's certificates are replaced by making a new bundle with init)")
+    try:
+        check_id("edge_id", edge)
+    except ProtocolError as exc:
+        raise PkiError(str(exc)) from None
+    if not os.path.isdir(folder):
+        raise PkiError(f"{folder}: no such folder")
+    ca_path = os.path.join(folder, CA_PEM)
+    ca = read_cert(ca_path)
+    bundle, public = _edge_files(folder, edge)
+    certs = []
+    for path in (public, os.path.join(bundle, CERT)):
+        if not os.path.isfile(path):
+            continue
+        cert = read_cert(path)
+        name = split_name(common_name(cert))[0]
+        if name != edge:
+            raise PkiError(f"{path}: its certificate is {common_name(cert)!r}, not one of {edge!r}")
+        if not signed_by(cert, ca):
+            raise PkiError(f"{path}: not signed by {ca_path}")
+        if all(cert_pem(cert) != cert_pem(c) for _, c in certs):
+            certs.append((path, cert))
+    if not certs:
+        raise PkiError(f"revoke: no certificate of {edge!r} in {public} or {bundle} (nothing to revoke)")
+    old = _read_list(folder)
+    revoked = old
+    for _, cert in certs:
+        revoked = revoked.with_certificate(cert, edge, common_name(cert), reason)
+    changed = _publish(folder, revoked)
+    aside = os.path.join(folder, "revoked")
+    if os.path.isdir(bundle):
+        make_folder(aside, exist_ok=True)
+        tag = split_name(common_name(certs[-1][1]))[1] or fingerprint(certs[-1][1])
+        target = os.path.join(aside, f"{edge}-{tag}")
+        if os.path.lexists(target):
+            raise PkiError(f"{target} exists; move it away and run revoke again (the list is written already)")
+        os.rename(bundle, target)
+        changed.append(target)
+    if os.path.lexists(public):
+        os.unlink(public)
+        changed.append(public)
+    entries = [e for e in revoked.certificates if e not in old.certificates]
+    return entries, changed
+
+
+def rotate_weights_key(folder: str, reason: str = "") -> tuple[str, str, list[str]]:
+    """Revoke the weights signing key and make a new pair; -> (old key id, new key id, files written).
+
+    Order: the list (with the old key) first, then the new public key into DIR/cloud and every
+    edge folder, then the new private key. Run it again after an interruption: a key that is
+    revoked already is simply replaced."""
+    cloud = os.path.join(folder, CLOUD)
+    verify_path, signing_path = os.path.join(cloud, VERIFY), os.path.join(cloud, SIGNING)
+    verify = read_public_key(verify_path)
+    if not isinstance(verify, ed25519.Ed25519PublicKey):
+        raise PkiError(f"{verify_path}: not an Ed25519 public key")
+    old_id = weights_key_id(verify)
+    revoked = _read_list(folder).with_weights_key(verify, old_id, reason)
+    changed = _publish(folder, revoked)
+    signing = ed25519.Ed25519PrivateKey.generate()
+    new_pem = public_pem(signing.public_key())
+    for bundle in [cloud] + [b for b in _identity_folders(folder) if os.path.basename(b) != DASHBOARD]:
+        path = os.path.join(bundle, VERIFY)
+        _replace(path, new_pem, PUBLIC)
+        changed.append(path)
+    _replace(signing_path, private_pem(signing), PRIVATE)
+    changed.append(signing_path)
+    return old_id, weights_key_id(signing.public_key()), changed
+
+
+def _replace(path: str, data: bytes, mode: int) -> None:
+    """`path` holds the old bytes or the new ones (a temporary file with `mode`, renamed over it)."""
+    tmp = f"{path}.{secrets.token_hex(6)}.tmp"
+    write_new(tmp, data, mode)
+    try:
+        os.replace(tmp, path)
+    except OSError as exc:
+        os.unlink(tmp)
+        raise PkiError(f"{path}: cannot replace: {exc.strerror}") from None
 
 
 # -- show ----------------------------------------------------------------------------------------------
@@ -396,7 +553,7 @@ def add_edge(folder: str, edge: str, days: int = DEFAULT_DAYS,
 @dataclass
 class Row:
     role: str                 # ca, cloud, edge, reader
-    name: str                 # the certificate's CN
+    name: str                 # the name in the certificate's CN (the part before "@<tag>")
     not_after: dt.datetime
     days_left: int
     fingerprint: str
@@ -409,6 +566,7 @@ class Report:
     rows: list[Row]
     weights_key_id: str
     weights_path: str
+    revoked: Revocations = field(default_factory=Revocations)
 
     def problems(self) -> int:
         return sum(1 for r in self.rows if r.notes)
@@ -420,10 +578,14 @@ def days_left(not_after: dt.datetime, now: dt.datetime) -> int:
 
 
 def _row(role: str, path: str, ca: x509.Certificate | None, now: dt.datetime,
-         ca_copy: str | None = None, ca_pem: bytes | None = None) -> Row:
+         ca_copy: str | None = None, ca_pem: bytes | None = None,
+         revoked: Revocations | None = None) -> Row:
     cert = read_cert(path)
     end = cert.not_valid_after_utc
-    row = Row(role, common_name(cert), end, days_left(end, now), fingerprint(cert), path)
+    cn = common_name(cert)
+    row = Row(role, split_name(cn)[0] if role != "ca" else cn, end, days_left(end, now), fingerprint(cert), path)
+    if revoked is not None and revoked.certificate(cert, cn) is not None:
+        row.notes.append("REVOKED")
     if end <= now:
         row.notes.append("EXPIRED")
     elif cert.not_valid_before_utc > now:
@@ -446,13 +608,14 @@ def inspect(folder: str, now: dt.datetime | None = None) -> Report:
     ca_path = os.path.join(folder, CA_PEM)
     ca_pem = read_bytes(ca_path)
     ca = read_cert(ca_path)
+    revoked = _read_list(folder)
     rows = [_row("ca", ca_path, None, now)]
     if not signed_by(ca, ca):
         rows[0].notes.append("not self-signed")
     cloud = os.path.join(folder, CLOUD)
     cloud_cert = os.path.join(cloud, CERT)
     if os.path.exists(cloud_cert):
-        rows.append(_row("cloud", cloud_cert, ca, now, os.path.join(cloud, CA_PEM), ca_pem))
+        rows.append(_row("cloud", cloud_cert, ca, now, os.path.join(cloud, CA_PEM), ca_pem, revoked))
         if rows[-1].name != CLOUD:
             rows[-1].notes.append(f"CN should be {CLOUD!r}")
 
@@ -463,12 +626,14 @@ def inspect(folder: str, now: dt.datetime | None = None) -> Report:
         if not isinstance(pub, ed25519.Ed25519PublicKey):
             raise PkiError(f"{verify_path}: not an Ed25519 public key")
         key_id, cloud_verify = weights_key_id(pub), public_pem(pub)
+        if revoked.weights_key(pub) is not None:
+            key_id += " (REVOKED: finish with revoke --weights-key)"
 
     def pair(role, bundles: dict[str, str], copies: dict[str, str], where: str):
         for name in sorted(set(bundles) | set(copies)):
             if name in bundles:
                 bundle = os.path.dirname(bundles[name])
-                row = _row(role, bundles[name], ca, now, os.path.join(bundle, CA_PEM), ca_pem)
+                row = _row(role, bundles[name], ca, now, os.path.join(bundle, CA_PEM), ca_pem, revoked)
                 if name not in copies:
                     row.notes.append(f"not in {where} (the cloud will refuse it)")
                 elif read_bytes(copies[name]) != read_bytes(bundles[name]):
@@ -480,7 +645,7 @@ def inspect(folder: str, now: dt.datetime | None = None) -> Report:
                     elif cloud_verify is not None and public_pem(read_public_key(verify)) != cloud_verify:
                         row.notes.append(f"{VERIFY} differs from the cloud's")
             else:
-                row = _row(role, copies[name], ca, now)
+                row = _row(role, copies[name], ca, now, revoked=revoked)
                 row.notes.append("only in the cloud's list (no bundle folder)")
             if row.name != name:
                 row.notes.append(f"CN {row.name!r} does not match the file name")
@@ -494,4 +659,4 @@ def inspect(folder: str, now: dt.datetime | None = None) -> Report:
     bundles = {DASHBOARD: dash_cert} if os.path.exists(dash_cert) else {}
     copies = {os.path.basename(p)[:-4]: p for p in glob.glob(os.path.join(glob.escape(cloud), "readers", "*.pem"))}
     pair("reader", bundles, copies, os.path.join(cloud, "readers"))
-    return Report(rows, key_id, verify_path if key_id else "")
+    return Report(rows, key_id, verify_path if key_id else "", revoked)

@@ -14,7 +14,7 @@ R^m (m = deter dim), both initialised N(0, 1); pair i couples c^A_i with c^T_i.
   Eq. 5   S^T_i = {t_p : a_p in S^A_i}
   Eq. 6   J_T = sum_i sum_{(a,t)} -sg(S_C(c^A_i, a)) D_C(c^T_i, sg(t)) + sum_i sum_{t in S^T_i} -D_C(sg(c^T_i), t)
 Losses are -J. With reduction "mean" (the default, agent.act.reduction) every sum is turned into
-a mean over its terms (cloud/losses/README.md); with "sum" they are the paper's literal sums:
+a mean over its terms (cloud/learn/losses/README.md); with "sum" they are the paper's literal sums:
   loss_A = mean_p D_C(c^A_{sigma(p)}, a_p)  -  mean_{i<j} D_C(c^A_i, c^A_j)
   loss_T = mean_{i,p} sg(S_C(c^A_i, a_p)) D_C(c^T_i, sg(t_p))  +  mean_p D_C(sg(c^T_{sigma(p)}), t_p)
   (sum: each mean times its number of terms, N valid pairs, k(k-1)/2 prototype pairs, k N.)

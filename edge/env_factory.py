@@ -1,5 +1,5 @@
-"""The edge's environment from `env.task`: a DMC task (env.py) or a Gymnasium one (gym_env.py),
-behind one interface (reset/step -> env.py's Step, task, period, action_dim, image_shape, ...).
+"""The edge's environment from `env.task`: a DMC task (dmc_env.py) or a Gymnasium one (gym_env.py),
+behind one interface (reset/step -> frame_masking.py's Step, task, period, action_dim, image_shape, ...).
 
     env = make_env(cfg.env, seed=0)                 # MaskedEnv or GymEnv; errors are one-line ValueErrors
     env = wrap_env(my_gym_env, cfg.env, seed=0)     # a Gymnasium env object the caller made (and closes)
@@ -12,7 +12,7 @@ from selfdreamer.common.config.tasks import task_kind, wire_task
 
 def make_env(cfg: EnvConfig, seed: int, eval: bool = False):
     if task_kind(cfg.task) == "dmc":
-        from .env import MaskedEnv
+        from .dmc_env import MaskedEnv
         return MaskedEnv(cfg, seed=seed, eval=eval)
     from .gym_env import GymEnv
     from .gym_tasks import make_gym_env

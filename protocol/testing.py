@@ -1,6 +1,9 @@
-"""The in-process fake of transport.Transport: same interface, no zenoh, for unit tests.
+"""Test doubles of the transport, for tests only: no production module imports this one
+(tests/test_layering.py checks it). FakeTransport implements transport_api.TransportAPI, as the
+zenoh facade does, over an in-process hub instead of a network.
 
     net = FakeNetwork(); a, b = net.transport("a"), net.transport("b")
+    net.up = False                             # a router outage: puts vanish, gets get no replies
 """
 from __future__ import annotations
 
@@ -9,9 +12,10 @@ import threading
 import time
 from typing import Callable, Iterator
 
+from .busy import BUSY
 from .dispatch import _Dispatcher, _Handle
-from .netvalues import BUSY, Counters, Message, Reply, Request
 from .session import SessionSpec
+from .transport_api import Counters, Message, Reply, Request
 
 
 def key_matches(pattern: str, key: str) -> bool:
@@ -70,11 +74,14 @@ class _FakeQuerier:
 class FakeTransport:
     def __init__(self, net: FakeNetwork, name: str):
         self.net, self.name = net, name
-        self.counters = Counters()
+        self.traffic = Counters()
         self.spec = SessionSpec(mode="peer")
         self._handles: list = []
         self._tokens: list[str] = []
         self._closed = False
+
+    def counters(self) -> dict[str, int]:
+        return self.traffic.snapshot()
 
     @classmethod
     @contextlib.contextmanager
@@ -103,19 +110,19 @@ class FakeTransport:
         return self.net.up
 
     def put(self, key: str, data: bytes, *, block: bool = False, attachment: bytes | None = None) -> None:
-        self.counters.add(bytes_out=len(data), puts=1)
+        self.traffic.add(bytes_out=len(data), puts=1)
         with self.net.lock:
             if not self.net.up or len(data) > self.net.max_message_bytes:
                 return
             targets = [(t, d) for p, t, d in self.net.subs if key_matches(p, key)]
         for t, d in targets:
-            t.counters.add(bytes_in=len(data), samples_in=1)
+            t.traffic.add(bytes_in=len(data), samples_in=1)
             d.offer(Message(key, bytes(data), attachment))
 
     def get(self, key: str, payload: bytes | None = None, timeout: float = 5.0,
             attachment: bytes | None = None) -> list[Reply]:
         payload = payload or b""
-        self.counters.add(bytes_out=len(payload), gets=1)
+        self.traffic.add(bytes_out=len(payload), gets=1)
         with self.net.lock:
             if not self.net.up:
                 return []
@@ -130,9 +137,9 @@ class FakeTransport:
 
             def send(ok: bool, data: bytes, box=box, done=done, t=t) -> None:
                 box["reply"] = Reply(ok, bytes(data), key if ok else "")
-                t.counters.add(bytes_out=len(data))
+                t.traffic.add(bytes_out=len(data))
                 done.set()
-            t.counters.add(bytes_in=len(payload), requests_in=1)
+            t.traffic.add(bytes_in=len(payload), requests_in=1)
             d.offer(Request(key, bytes(payload), attachment, send))
             events.append((box, done))
         out = []
@@ -143,16 +150,18 @@ class FakeTransport:
             else:
                 out.append(Reply(False, b"Timeout"))
         for r in out:
-            self.counters.add(bytes_in=len(r.payload), replies_in=1)
+            self.traffic.add(bytes_in=len(r.payload), replies_in=1)
         return out
 
     def querier(self, key: str, timeout: float = 10.0) -> _FakeQuerier:
         return _FakeQuerier(self, key, timeout)
 
     def serve(self, key: str, on_request: Callable[[Request], None], *, queue_size: int = 64,
-              threads: int = 1) -> _Handle:
-        disp = _Dispatcher(f"fake-serve:{key}", on_request, self.counters, queue_size=queue_size,
-                           threads=threads, on_full=lambda req: req.reply_error(BUSY))
+              threads: int = 1, gate: Callable[[Request], bool] | None = None,
+              on_full: Callable[[Request], None] | None = None) -> _Handle:
+        disp = _Dispatcher(f"fake-serve:{key}", on_request, self.traffic, queue_size=queue_size,
+                           threads=threads, gate=gate,
+                           on_full=on_full or (lambda req: req.reply_error(BUSY)))
         entry = (key, self, disp)
         with self.net.lock:
             self.net.services.append(entry)
@@ -160,7 +169,7 @@ class FakeTransport:
 
     def subscribe(self, key: str, on_message: Callable[[Message], None], *, queue_size: int = 64,
                   latest_only: bool = False) -> _Handle:
-        disp = _Dispatcher(f"fake-sub:{key}", on_message, self.counters, queue_size=queue_size,
+        disp = _Dispatcher(f"fake-sub:{key}", on_message, self.traffic, queue_size=queue_size,
                            latest_only=latest_only)
         entry = (key, self, disp)
         with self.net.lock:
@@ -174,7 +183,7 @@ class FakeTransport:
             self.net._liveliness(key, True)
 
     def watch_alive(self, pattern: str, on_change: Callable[[str, bool], None]) -> _Handle:
-        disp = _Dispatcher(f"fake-alive:{pattern}", lambda kv: on_change(*kv), self.counters, queue_size=1024)
+        disp = _Dispatcher(f"fake-alive:{pattern}", lambda kv: on_change(*kv), self.traffic, queue_size=1024)
         entry = (pattern, disp)
         with self.net.lock:
             self.net.watchers.append(entry)

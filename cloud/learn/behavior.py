@@ -16,11 +16,11 @@ from __future__ import annotations
 import torch
 
 from selfdreamer.common.dists import TanhNormal, unit_normal_nll
-from selfdreamer.common.heads import MLP, Actor
+from selfdreamer.common.heads import MLP, ActorHead
 from selfdreamer.common.rssm import RSSM, State
 
 
-def imagine(rssm: RSSM, actor: Actor, start: State, horizon: int) -> tuple[torch.Tensor, TanhNormal]:
+def imagine(rssm: RSSM, actor: ActorHead, start: State, horizon: int) -> tuple[torch.Tensor, TanhNormal]:
     """start: State of (N, ...) tensors -> feats (H, N, F) and the policy at every feat (H, N, A)."""
     state = start
     feats, means, stds = [], [], []

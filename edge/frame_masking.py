@@ -1,0 +1,76 @@
+"""What every edge environment hands the actor: the Step of index i, its frame rendered only when
+the masking rule (protocol/masking.py) keeps it, and the checks they share (FrameMasking), for the
+DMC env (dmc_env.py) and the Gymnasium one (gym_env.py) alike.
+
+Step i holds the frame rendered after the i-th action (the reset frame at i = 0), the action that
+led to it and the reward summed over the action repeat (the EpisodeChunk fields of protocol/README.md).
+Only kept steps are rendered; the policy's observation at any step is the last kept frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from selfdreamer.protocol.masking import is_kept
+
+ACTION_TOLERANCE = 1e-5   # float32 rounding of a tanh output may land just past +-1
+
+
+@dataclass(frozen=True)
+class Step:
+    index: int                 # episode step i, 0 = reset
+    obs: np.ndarray            # (H, W, 3) uint8, read-only: the frame of the last kept step <= i
+    kept: bool                 # whether this step's frame was rendered (and is stored and sent)
+    frame: np.ndarray | None   # this step's frame when kept (the same array as obs), else None
+    action: np.ndarray         # float32 (A,) in [-1, 1]: the action that led here (zeros at i = 0)
+    reward: float              # summed over the action repeat (0 at i = 0)
+    discount: float            # 0 only when the task truly terminated
+    is_first: bool
+    is_last: bool
+
+    @property
+    def is_terminal(self) -> bool:
+        return self.discount == 0.0
+
+
+class FrameMasking:
+    """What every edge environment shares (DMC here, Gymnasium in gym_env.py): the action check, the
+    Step of index i with its frame rendered only when the masking rule keeps it, the context manager.
+    A subclass sets action_dim, task, period, phase, _index, _last_frame and implements _frame(i)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _check_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float32)
+        where = f"{type(self).__name__}.step"
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"{where}: action shape {a.shape}, expected ({self.action_dim},) for {self.task}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: action is not finite: {a}")
+        if np.any(np.abs(a) > 1.0 + ACTION_TOLERANCE):
+            raise ValueError(f"{where}: action outside [-1, 1]: {a}")
+        return np.clip(a, -1.0, 1.0)
+
+    def full_observation(self) -> "FrameMasking":
+        """Keep every frame from the next reset on (P=1), for the full-observation evaluation
+        (train.eval_full): the same env, seed and episodes, only unmasked."""
+        self.period, self.phase = 1, 0
+        return self
+
+    def _record(self, action: np.ndarray, reward: float, discount: float, is_last: bool) -> Step:
+        i = self._index
+        kept = is_kept(i, self.period, self.phase)
+        frame = None
+        if kept:
+            frame = self._frame(i)
+            frame.setflags(write=False)
+            self._last_frame = frame
+        self._done = is_last
+        assert self._last_frame is not None, "step 0 is always kept"
+        return Step(index=i, obs=self._last_frame, kept=kept, frame=frame, action=action,
+                    reward=reward, discount=discount, is_first=i == 0, is_last=is_last)
