@@ -23,6 +23,8 @@ COMMANDS: dict[str, str] = {
     "weights-fidelity": "selfdreamer.benchmarks.weights_fidelity",  # trained policy after float16/int8 vs float32
     "weights-delta": "selfdreamer.benchmarks.weights_delta",   # full vs delta bytes per publish, lag under the budget
     "link-budget": "selfdreamer.benchmarks.link_budget",   # uplink/downlink bytes per env step vs raw
+    "link-live": "selfdreamer.benchmarks.link_live",       # the whole link measured on a running stack via relays
+    "mask-cost": "selfdreamer.benchmarks.mask_cost",       # adaptive masking's render + judge cost vs P=2
     "startup": "selfdreamer.benchmarks.startup",             # the launcher: time to a live stack, Ctrl-C to exit
     "time-to-learn": "selfdreamer.benchmarks.time_to_learn",  # the main stack: minutes to the first eval return >= 100
     "reproduce": "selfdreamer.benchmarks.reproduce",         # the paper's Tables 1-4: runs, table.md, curves

@@ -14,7 +14,7 @@ Three cases, each --seconds long: the honest edge alone; with the flooder under 
 (cloud.edge_rate auto); with the flooder and the per-edge limits off (cloud.edge_rate=off: what the
 attack met). For each: the honest edge's acked chunks/s, the flooder's, the flooder's share of the
 stored chunks, its share of sampled batch rows (the store rebuilt into a Replay and sampled, 2,000
-rows: proportional sampling, the secure default train.max_edge_share auto = twice an equal share,
+rows: proportional sampling, the secure default train.max_edge_share auto = min(2 / edges, 1 / edges + 0.05),
 and max_edge_share 0.5 = an equal share), and the evaluation requests the stored env steps would
 have started (one per train.eval_every env steps) per minute. The eval section then plays one
 evaluation through the cloud's EvalTracker with edge-1 answering its 5 honest returns and edge-2
@@ -96,7 +96,7 @@ def sampled_shares(store_root: str, flooder: str, rows: int = 2000) -> dict:
     from selfdreamer.cloud.store import ChunkStore
     store = ChunkStore(store_root)
     out = {}
-    for name, share in (("proportional", EdgeShare()), ("secure_auto", EdgeShare(1.0, 2.0)),
+    for name, share in (("proportional", EdgeShare()), ("secure_auto", EdgeShare(1.0, 2.0, 0.05)),
                         ("equal_0.5", EdgeShare(0.5))):
         replay = Replay(store, capacity=0, compressed=True, edge_share=share)
         if not replay.can_sample(51):

@@ -1,22 +1,36 @@
 """`selfdreamer-bench gpu-check`: the GPU path checked in one bounded run (benchmarks/gpu_check.sh).
 
     python -m selfdreamer.benchmarks.gpu_check [--smoke] [--device auto|cuda|cpu] [--out DIR]
-        [--budget-s 450] [--e2e-s 180] [--edges 8] [--render faithful|fast] [--compile-algos selfdreamer]
+        [--budget-s 450] [--e2e-s 180] [--edges 8] [--render faithful|fast]
+        [--modes off off+graphs step+graphs step] [--compile-algos selfdreamer] [--no-costs]
 
-In this order, each step bounded so that the whole run ends within --budget-s:
-1. the learner table, eager: every algorithm (selfdreamer, dreamerpro, dreamer, tpc) at the preset
-   (paper) in float32 and bf16 autocast, --warmup + --steps updates each on synthetic batches
-   (learner_step.py, one process); a cell PASSes when every update ran and every loss is finite.
+The learner's cells are (algorithm, precision, mode), a mode being train.compile with "+graphs" for
+train.cuda_graphs true: off (eager), off+graphs (eager, captured in CUDA graphs), scan, step
+(compiled whole), step+graphs (compiled whole and captured). In this order, each step bounded so
+that the whole run ends within --budget-s:
+1. the learner cells that compile nothing, on synthetic batches (learner_step.py), --warmup +
+   --steps updates each: mode off for every algorithm (selfdreamer, dreamerpro, dreamer, tpc) at the
+   preset (paper) in float32 and bf16 autocast, in one process (bounded by --learner-s and by what
+   the stack is kept; a cell it does not finish FAILs); then off+graphs for --compile-algos (default
+   selfdreamer), bf16 then float32, in one process (bounded by --graphs-s and what is left; at least
+   4 warm-up updates, so that every timed update replays the captured graph; a cell it does not
+   finish is a SKIP). A cell PASSes when every update ran and every loss is finite.
 2. the stack: a render probe (ms per policy step of the edge's env in both renderers, and which GL
    renderer EGL gave), then `selfdreamer-cloud --device D` with --edges real edges (real rendering,
-   env.render=--render) for --e2e-s seconds; its metrics.jsonl gives the update time, the updates/s
-   and the env steps/s, and the last update's losses must be finite.
-3. torch.compile cells, in the budget left: --compile-algos (default selfdreamer) in bf16 then
-   float32, one process per cell (compilation takes about a minute per algorithm and precision);
-   a cell the budget cannot hold, or whose compilation outlasts what is left, is a SKIP with the reason.
+   env.render=--render) for --e2e-s seconds from when every edge has logged its start line (bounded
+   by --startup-s); its metrics.jsonl gives the update time, the updates/s and the env steps/s, and
+   the last update's losses must be finite.
+3. the compiled cells, in the budget left, in the order of --modes (default step+graphs, then step),
+   bf16 before float32, one process per cell (a first update compiles for minutes): a cell the
+   budget cannot hold, or whose compilation outlasts what is left, is a SKIP with the reason.
 4. hours per 1M env steps at the preset's train ratio: updates needed (1M / action_repeat x
    cloud.train_ratio) / the learner's updates/s, and 1M / the edges' env steps/s; the run takes the
-   larger of the two.
+   larger of the two. Each learner cell's h/1M is the updates needed x its median step.
+Off CUDA, every +graphs cell is a SKIP with the reason (train.cuda_graphs is CUDA-only). Per cell:
+ms/update, first-update seconds (with compile: the compilation), h/1M, ops per update, GPU kernels
+per update, MFU and peak memory where learner_step measures them (--no-costs: not ops, kernels and
+MFU). The fastest finished cell of the first --compile-algos algorithm gives the recommended
+settings (on CUDA: the preset's CUDA default) and its h/1M goes in the summary line.
 Prints one PASS/FAIL/SKIP line per check as it ends, then the tables; writes gpu_check.json (and the
 cloud's metrics.jsonl and logs) to --out. Exit status 1 if any check failed, 2 for bad arguments.
 --smoke (also the default without CUDA): the same steps on the CPU with the debug preset, tiny
@@ -48,13 +62,13 @@ MILLION = 1_000_000
 # what the full run on a GPU and the CPU smoke run use unless a flag says otherwise
 PROFILES = {
     "full": {"preset": "paper", "precisions": ["32", "bf16"], "budget_s": 450.0, "e2e_s": 180.0, "edges": 8, "warmup": 3, "steps": 10,
-             "startup_s": 150.0, "learner_s": 150.0, "min_compile_s": 75.0, "compile_cap_s": 1e9,
-             "workers": 4, "stack_overhead_s": 90.0},
+             "startup_s": 150.0, "learner_s": 150.0, "graphs_s": 60.0, "min_compile_s": 75.0,
+             "compile_cap_s": 1e9, "workers": 4, "stack_overhead_s": 90.0, "costs": True},
     # the smoke run gives its one compile cell 15 s: on a CPU that never finishes (the debug preset's
     # compilation takes minutes), so it checks the bounded, killed compile process and its SKIP line
     "smoke": {"preset": "debug", "precisions": ["32"], "budget_s": 120.0, "e2e_s": 20.0, "edges": 2, "warmup": 1, "steps": 1,
-              "startup_s": 90.0, "learner_s": 60.0, "min_compile_s": 10.0, "compile_cap_s": 15.0,
-              "workers": 1, "stack_overhead_s": 40.0},
+              "startup_s": 90.0, "learner_s": 60.0, "graphs_s": 30.0, "min_compile_s": 10.0,
+              "compile_cap_s": 15.0, "workers": 1, "stack_overhead_s": 40.0, "costs": True},
 }
 STOP_S = 45.0         # SIGTERM to exit: edges, then the cloud's final checkpoint
 SUMMARY_S = 5.0       # kept for the tables at the end
@@ -163,11 +177,49 @@ def last_line(path: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------- 1, 3: learner
-def learner_cmd(args, algos, precisions, compile_: str, json_path: str) -> list[str]:
+# The learner's modes: name -> (train.compile, train.cuda_graphs). `off` runs for every --algos, the
+# others for --compile-algos; the uncompiled ones before the stack (seconds each), the compiled ones
+# after it in the budget left (their first update compiles for minutes).
+MODES = {"off": ("off", False), "off+graphs": ("off", True), "scan": ("scan", False),
+         "step": ("step", False), "step+graphs": ("step", True)}
+DEFAULT_MODES = ["off", "off+graphs", "step+graphs", "step"]   # the compiled ones run in this order
+GRAPH_WARMUP = 4      # cloud/learn/step.py WARMUP eager calls + the capture: every timed update a replay
+
+
+def compiled(mode: str) -> bool:
+    return MODES[mode][0] != "off"
+
+
+def graphs(mode: str) -> bool:
+    return MODES[mode][1]
+
+
+def precision_name(precision: str) -> str:
+    return "bf16" if precision == "bf16" else "float32"
+
+
+def cell_name(algo: str, precision: str, mode: str) -> str:
+    return f"learner {algo} {precision_name(precision)} mode={mode}"
+
+
+def mode_algos(args) -> list[str]:
+    """The algorithms with cells in the modes other than off (--compile-algos)."""
+    return list(ALGOS) if "all" in args.compile_algos else [a for a in ALGOS if a in args.compile_algos]
+
+
+def precision_order(args) -> list[str]:
+    return sorted(args.precisions, key=lambda p: p != "bf16")      # bf16 first: what a GPU run would use
+
+
+def learner_cmd(args, algos, precisions, mode: str, json_path: str) -> list[str]:
+    compile_, cuda_graphs = MODES[mode]
+    warmup = max(args.warmup, GRAPH_WARMUP) if cuda_graphs else args.warmup
     cmd = [sys.executable, "-m", "selfdreamer.benchmarks.learner_step", "--preset", args.preset,
            "--device", args.device, "--algos", *algos, "--precision", *precisions, "--compile", compile_,
-           "--warmup", str(args.warmup), "--steps", str(args.steps), "--no-sections", "--no-overhead",
-           "--json", json_path]
+           "--cuda-graphs", "on" if cuda_graphs else "off", "--warmup", str(warmup), "--steps", str(args.steps),
+           "--no-sections", "--no-overhead", "--json", json_path]
+    if not args.costs:
+        cmd.append("--no-costs")
     if args.inject_nan:
         cmd += ["--inject-nan", *args.inject_nan]
     if args.learner_set:
@@ -175,78 +227,179 @@ def learner_cmd(args, algos, precisions, compile_: str, json_path: str) -> list[
     return cmd
 
 
-def cell_name(algo: str, precision: str, compiled: bool) -> str:
-    return f"learner {algo} {'bf16' if precision == 'bf16' else 'float32'} compile={'on' if compiled else 'off'}"
+def _skipped_cell(algo: str, precision: str, mode: str, status: str, why: str) -> dict:
+    return {"algo": algo, "precision": precision, "mode": mode, "compile": compiled(mode),
+            "compile_mode": MODES[mode][0], "cuda_graphs": graphs(mode), "status": status, "error": why,
+            "step_ms": None, "h_per_1m": None, "first_update_s": None, "peak_mem_mib": None, "updates": 0}
 
 
-def run_learner(args, work: str, algos, precisions, compiled: bool, timeout_s: float, tag: str,
-                checks: Checks, timeout_status: str = "FAIL") -> list[dict]:
-    """learner_step.py in one bounded process; one check per expected cell (missing ones say why)."""
+def _pass_detail(cell: dict) -> str:
+    parts = [f"{cell['step_ms']:.1f} ms/update (median of {len(cell['step_ms_all'])})",
+             f"{cell['h_per_1m']:.2f} h per 1M env steps", f"first update {cell['first_update_s']:.2f} s"]
+    if cell.get("ops") is not None:
+        parts.append(f"{cell['ops']} ops/update" + (f" ({cell['compiled_kernels']} compiled kernels)"
+                                                    if cell.get("compiled_kernels") else ""))
+    if cell.get("gpu_kernels") is not None:
+        parts.append(f"{cell['gpu_kernels']} GPU kernels/update")
+    if cell.get("mfu") is not None:
+        parts.append(f"MFU {100 * cell['mfu']:.0f}% ({cell['gflops']:.3g} of {cell['peak_gflops']:.3g} GFLOP/s)")
+    if cell.get("graph_breaks") is not None and compiled(cell["mode"]):
+        parts.append(f"{cell['graph_breaks']} graph breaks")
+    if cell.get("peak_mem_mib"):
+        parts.append(f"peak {cell['peak_mem_mib']:.0f} MiB")
+    parts.append(f"autocast {cell.get('autocast')}, {len(cell['losses'])} losses finite after "
+                 f"{cell['updates']} updates")
+    return ", ".join(parts)
+
+
+def run_learner(args, work: str, algos, precisions, mode: str, timeout_s: float, tag: str, checks: Checks,
+                needed: float, timeout_status: str = "FAIL") -> list[dict]:
+    """learner_step.py in one bounded process, every cell of algos x precisions in `mode`; one
+    check per expected cell (missing ones say why)."""
     json_path, log_path = os.path.join(work, f"learner-{tag}.json"), os.path.join(work, f"learner-{tag}.log")
     t0 = time.monotonic()
-    rc, timed_out = run_bounded(learner_cmd(args, algos, precisions, "on" if compiled else "off", json_path),
-                                log_path, timeout_s)
+    rc, timed_out = run_bounded(learner_cmd(args, algos, precisions, mode, json_path), log_path, timeout_s)
     wall = time.monotonic() - t0
     try:
         with open(json_path) as fh:
             got = {(c["algo"], c["precision"]): c for c in json.load(fh)["cells"]}
     except (OSError, ValueError, KeyError):
         got = {}
+    work_done = ("compilation + updates" if compiled(mode) else "capture + updates" if graphs(mode) else "updates")
     cells = []
     for precision in precisions:
         for algo in algos:
-            name = cell_name(algo, precision, compiled)
+            name = cell_name(algo, precision, mode)
             cell = got.get((algo, precision))
             if cell is None:
-                why = (f"{'compilation + updates' if compiled else 'updates'} not finished within its "
-                       f"{timeout_s:.0f} s bound" if timed_out else
+                why = (f"{work_done} not finished within its {timeout_s:.0f} s bound" if timed_out else
                        f"the learner process exited {rc} after {wall:.0f} s: {last_line(log_path)}")
-                cell = {"algo": algo, "precision": precision, "compile": compiled, "step_ms": None,
-                        "first_update_s": None, "peak_mem_mib": None, "updates": 0,
-                        "status": "SKIP" if timed_out and timeout_status == "SKIP" else "FAIL", "error": why}
+                cell = _skipped_cell(algo, precision, mode,
+                                     "SKIP" if timed_out and timeout_status == "SKIP" else "FAIL", why)
                 checks.add(cell["status"], name, why)
-            elif cell["status"] == "ok":
-                checks.add("PASS", name, f"{cell['step_ms']:.1f} ms/update (median of {len(cell['step_ms_all'])}),"
-                           f" first update {cell['first_update_s']:.2f} s, autocast {cell.get('autocast')}, "
-                           f"{len(cell['losses'])} losses finite after {cell['updates']} updates"
-                           + (f", peak {cell['peak_mem_mib']:.0f} MiB" if cell.get("peak_mem_mib") else ""))
             else:
-                checks.add("FAIL", name, cell["error"])
+                cell["mode"] = mode
+                cell["h_per_1m"] = needed * cell["step_ms"] / 1000 / 3600 if cell.get("step_ms") else None
+                if cell["status"] == "ok":
+                    checks.add("PASS", name, _pass_detail(cell))
+                else:
+                    checks.add("FAIL", name, cell["error"])
             cells.append(cell)
     return cells
 
 
-def compile_plan(args) -> list[tuple[str, str]]:
-    algos = ALGOS if args.compile_algos == ["all"] else [a for a in ALGOS if a in args.compile_algos]
-    order = sorted(args.precisions, key=lambda p: p != "bf16")       # bf16 first: what a GPU run would use
-    return [(a, p) for a in algos for p in order]
+def skip_unplanned(args, checks: Checks) -> None:
+    """SKIP lines for the cells no process runs: precisions left out, algorithms not in --compile-algos."""
+    modes = [m for m in args.modes if m != "off"]
+    for p in (p for p in PRECISIONS if p not in args.precisions):
+        why = ("not in --precisions: bf16 autocast is CUDA-only in the Learner (cloud/learn/learner.py), so on "
+               f"{args.device} a bf16 cell would time float32 again" if not args.device.startswith("cuda")
+               else "not in --precisions")
+        for algo in (args.algos if "off" in args.modes else []):
+            checks.add("SKIP", cell_name(algo, p, "off"), why)
+        for mode in modes:
+            for algo in mode_algos(args):
+                checks.add("SKIP", cell_name(algo, p, mode), why)
+    others = [a for a in ALGOS if a not in mode_algos(args)]
+    for mode in modes if others else []:
+        checks.add("SKIP", f"learner {' '.join(others)} mode={mode}",
+                   f"not in --compile-algos ({' '.join(args.compile_algos) or 'none'}): --compile-algos all "
+                   "runs every algorithm in every mode (a compiled cell compiles for minutes)")
 
 
-def run_compile_cells(args, work: str, budget: Budget, checks: Checks) -> list[dict]:
-    cells, plan = [], compile_plan(args)
-    for algo in ALGOS:
-        if algo not in {a for a, _ in plan}:
-            for p in args.precisions:
-                checks.add("SKIP", cell_name(algo, p, True),
-                           f"not in --compile-algos ({' '.join(args.compile_algos) or 'none'}): its compilation "
-                           "takes about a minute per precision; --compile-algos all times every one")
-    exhausted = None
-    for algo, precision in plan:
+def no_cuda_graphs(args, checks: Checks) -> list[dict]:
+    """Off CUDA, every CUDA-graph cell is a SKIP with the reason (no process runs)."""
+    cells = []
+    why = f"CUDA graphs need a CUDA device (train.cuda_graphs is CUDA-only; this run is on {args.device})"
+    for mode in (m for m in args.modes if graphs(m)):
+        for precision in precision_order(args):
+            for algo in mode_algos(args):
+                checks.add("SKIP", cell_name(algo, precision, mode), why)
+                cells.append(_skipped_cell(algo, precision, mode, "SKIP", why))
+    return cells
+
+
+def run_uncompiled(args, work: str, budget: Budget, checks: Checks, reserve_s: float, needed: float) -> list[dict]:
+    """Before the stack (reserve_s kept for it): `off` for every --algos in one process (a cell it
+    does not finish FAILs), then `off+graphs` for --compile-algos in another (CUDA; in what the
+    first left, a cell it does not finish is a SKIP)."""
+    cells = []
+    if "off" in args.modes and args.algos:
+        bound = min(args.learner_s, max(10.0, budget.left() - reserve_s - SUMMARY_S))
+        cells += run_learner(args, work, args.algos, args.precisions, "off", bound, "eager", checks, needed)
+    if args.device.startswith("cuda") and "off+graphs" in args.modes and mode_algos(args):
+        bound = min(args.graphs_s, max(10.0, budget.left() - reserve_s - SUMMARY_S))
+        cells += run_learner(args, work, mode_algos(args), precision_order(args), "off+graphs", bound,
+                             "off-graphs", checks, needed, timeout_status="SKIP")
+    return cells
+
+
+def compile_plan(args) -> list[tuple[str, str, str]]:
+    """(mode, precision, algo) of the compiled cells, in the order they run: the modes as --modes
+    lists them (default step+graphs, then step), bf16 before float32, algorithms in ALGOS order."""
+    cuda = args.device.startswith("cuda")
+    return [(m, p, a) for m in args.modes if compiled(m) and (cuda or not graphs(m))
+            for p in precision_order(args) for a in mode_algos(args)]
+
+
+def run_compile_cells(args, work: str, budget: Budget, checks: Checks, needed: float) -> list[dict]:
+    """One bounded process per compiled cell, in the budget left: a cell that does not fit, or
+    whose compilation outlasts what is left, is a SKIP with the reason."""
+    cells, exhausted = [], None
+    for mode, precision, algo in compile_plan(args):
         left = budget.left() - SUMMARY_S
         if exhausted is None and left < args.min_compile_s:
             exhausted = (f"time budget exhausted: {max(0.0, left):.0f} s left of --budget-s {budget.total:.0f}, "
-                         f"a compile cell is given at least {args.min_compile_s:.0f} s")
+                         f"a compiled cell is given at least {args.min_compile_s:.0f} s")
         if exhausted:
-            checks.add("SKIP", cell_name(algo, precision, True), exhausted)
-            cells.append({"algo": algo, "precision": precision, "compile": True, "status": "SKIP",
-                          "error": exhausted, "step_ms": None, "first_update_s": None, "peak_mem_mib": None})
+            checks.add("SKIP", cell_name(algo, precision, mode), exhausted)
+            cells.append(_skipped_cell(algo, precision, mode, "SKIP", exhausted))
             continue
-        got = run_learner(args, work, [algo], [precision], True, min(left, args.compile_cap_s),
-                          f"compile-{algo}-{precision}", checks, timeout_status="SKIP")
+        got = run_learner(args, work, [algo], [precision], mode, min(left, args.compile_cap_s),
+                          f"{mode.replace('+', '-')}-{algo}-{precision}", checks, needed, timeout_status="SKIP")
         cells += got
         if got and got[0]["status"] == "SKIP" and left <= args.compile_cap_s:
-            exhausted = f"time budget exhausted by the compile cell before it ({algo} {precision})"
+            exhausted = (f"time budget exhausted by the compiled cell before it ({algo} "
+                         f"{precision_name(precision)} mode={mode})")
     return cells
+
+
+def fastest(args, cells: list[dict]) -> dict | None:
+    """The fastest finished cell of the first --compile-algos algorithm (else of the first --algos):
+    its mode and precision as the settings to recommend, what it was compared with, what did not finish."""
+    algos = mode_algos(args) or list(args.algos)
+    if not algos:
+        return None
+    algo = algos[0]
+    mine = [c for c in cells if c["algo"] == algo]
+    done = sorted((c for c in mine if c["status"] == "ok" and c.get("step_ms")), key=lambda c: c["step_ms"])
+    if not done:
+        return {"algo": algo, "mode": None, "not_measured": [f"{c['mode']} {precision_name(c['precision'])}"
+                                                            for c in mine]}
+    best = done[0]
+    compile_, cuda_graphs = MODES[best["mode"]]
+    return {"algo": algo, "mode": best["mode"], "precision": best["precision"], "step_ms": best["step_ms"],
+            "h_per_1m": best["h_per_1m"],
+            "settings": [f"train.compile={compile_}", f"train.cuda_graphs={'true' if cuda_graphs else 'false'}",
+                         f"train.precision={best['precision']}"],
+            "compared": [f"{c['mode']} {precision_name(c['precision'])} {c['step_ms']:.1f} ms" for c in done],
+            "not_measured": [f"{c['mode']} {precision_name(c['precision'])} ({c['status']})"
+                             for c in mine if c not in done]}
+
+
+def print_fastest(args, best: dict | None) -> None:
+    if best is None:
+        return
+    if best["mode"] is None:
+        print(f"\nFastest {best['algo']} cell: none finished ({', '.join(best['not_measured']) or 'none ran'})")
+        return
+    print(f"\nFastest {best['algo']} cell: {precision_name(best['precision'])} mode={best['mode']}, "
+          f"{best['step_ms']:.1f} ms/update = {best['h_per_1m']:.2f} h per 1M env steps (the learner alone); "
+          f"compared: {', '.join(best['compared'])}"
+          + (f"; not finished: {', '.join(best['not_measured'])}" if best["not_measured"] else ""))
+    where = (f"CUDA default for the {args.preset} preset" if args.device.startswith("cuda") else
+             f"setting on {args.device} at the {args.preset} preset (a CPU run: not the CUDA recommendation)")
+    print(f"Recommended {where}: {' '.join(best['settings'])}")
 
 
 # ---------------------------------------------------------------------------------------- 2: the stack
@@ -279,7 +432,7 @@ def run_stack(args, work: str, budget: Budget) -> dict:
     cloud_log = os.path.join(work, "cloud.log")
     cloud = CHILDREN.start([sys.executable, "-m", "selfdreamer.cloud.cli", "--device", args.device, "--workers",
                             str(args.workers), "--listen", endpoint, "--logdir", logdir, "--new-run",
-                            "--deadline", str(args.e2e_s + args.startup_s + 120), *common,
+                            "--deadline", str(args.e2e_s + 2 * args.startup_s + 120), *common,
                             "--set", "train.eval_every=1000000000", *sets(args.cloud_set)], cloud_log)
     edges: list[subprocess.Popen] = []
     facts = {"endpoint": endpoint, "logdir": logdir, "edges": args.edges, "render": args.render,
@@ -299,14 +452,19 @@ def run_stack(args, work: str, budget: Budget) -> dict:
                                          "--edge-id", f"gpu-edge-{i}", "--seed", str(i),
                                          "--outbox", os.path.join(work, f"outbox-{i}"),
                                          "--summary", os.path.join(work, f"edge-{i}.json"),
-                                         "--deadline", str(args.e2e_s + 120), *common],
+                                         "--deadline", str(args.e2e_s + args.startup_s + 120), *common],
                                         os.path.join(work, f"edge-{i}.log")))
-        facts["t_start"] = time.time()
-        run_s = min(args.e2e_s, budget.left() - STOP_S - 15 - SUMMARY_S)
+        t1 = time.monotonic()
+        facts["error"] = _wait_for_edges(edges, work, cloud, cloud_log, args.startup_s)
+        if facts["error"]:
+            return facts
+        facts["edges_start_s"] = time.monotonic() - t1
+        facts["t_start"] = time.time()           # the window: every edge is up (imports and env built)
+        run_s = max(10.0, min(args.e2e_s, budget.left() - STOP_S - 15 - SUMMARY_S))    # 10 s at least
         if run_s < args.e2e_s:
-            print(f"  ... the edges run {max(0.0, run_s):.0f} s, not {args.e2e_s:.0f} s: that is what the budget "
-                  "has left", flush=True)
-        facts["e2e_s_run"] = run_s = max(10.0, run_s)
+            print(f"  ... the edges run {run_s:.0f} s, not {args.e2e_s:.0f} s: the budget has no more left",
+                  flush=True)
+        facts["e2e_s_run"] = run_s
         end, next_note = time.monotonic() + run_s, time.monotonic() + 30
         while time.monotonic() < end:
             dead = [i + 1 for i, e in enumerate(edges) if e.poll() is not None]
@@ -337,6 +495,26 @@ def run_stack(args, work: str, budget: Budget) -> dict:
         except (OSError, ValueError):
             facts["edge_summaries"].append(None)
     return facts
+
+
+def _wait_for_edges(edges: list, work: str, cloud, cloud_log: str, timeout_s: float) -> str | None:
+    """Until every edge has logged its start line (its imports done, its env built): None, else
+    what went wrong (an edge or the cloud exited, or timeout_s passed)."""
+    end = time.monotonic() + timeout_s
+    waiting = list(range(1, len(edges) + 1))
+    while waiting:
+        waiting = [i for i in waiting if not _started(os.path.join(work, f"edge-{i}.log"))]
+        dead = [i for i in waiting if edges[i - 1].poll() is not None]
+        if dead:
+            return (f"edge {dead[0]} exited {edges[dead[0] - 1].returncode} before it started: "
+                    f"{last_line(os.path.join(work, f'edge-{dead[0]}.log'))}")
+        if cloud.poll() is not None:
+            return f"the cloud exited {cloud.returncode} while the edges started: {last_line(cloud_log)}"
+        if waiting and time.monotonic() > end:
+            return f"edges {waiting} not started after {timeout_s:.0f} s (no start line in their logs)"
+        if waiting:
+            time.sleep(0.2)
+    return None
 
 
 def stats_records(logdir: str) -> list[dict]:
@@ -445,23 +623,27 @@ def stack_check(args, facts: dict, result: dict, checks: Checks) -> None:
 def print_tables(args, env: dict, cells: list[dict], ratio: float, action_repeat: int) -> None:
     needed = MILLION / action_repeat * ratio
     print(f"\nLearner.update, preset {args.preset}, device {args.device}, {args.warmup} warm-up + {args.steps} timed "
-          f"updates per cell on synthetic batches; h/1M = {needed:.0f} updates (1M env steps / action repeat "
-          f"{action_repeat} x train ratio {ratio:g}) x the median step, the learner alone; float32 = matmul "
-          f"precision {env['float32_matmul_precision']}, cuDNN TF32 {'on' if env['cudnn_allow_tf32'] else 'off'}")
-    print(f"| {'algo':<12} | {'precision':<9} | {'compile':<7} | {'status':<6} | {'first s':>8} | {'step ms':>8} | "
-          f"{'h/1M':>6} | {'peak MiB':>8} | note")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for c in sorted(cells, key=lambda c: (c["compile"], PRECISIONS.index(c["precision"]), ALGOS.index(c["algo"]))):
+          f"updates per cell on synthetic batches ({GRAPH_WARMUP} warm-up with CUDA graphs); h/1M = {needed:.0f} "
+          f"updates (1M env steps / action repeat {action_repeat} x train ratio {ratio:g}) x the median step, the "
+          f"learner alone; mode = train.compile (+graphs: train.cuda_graphs); float32 = matmul precision "
+          f"{env['float32_matmul_precision']}, cuDNN TF32 {'on' if env['cudnn_allow_tf32'] else 'off'}")
+    fmt = lambda v, spec: "-" if v is None else format(v, spec)     # noqa: E731
+    print(f"| {'algo':<12} | {'precision':<9} | {'mode':<11} | {'status':<6} | {'first s':>8} | {'step ms':>8} | "
+          f"{'h/1M':>6} | {'ops':>6} | {'GPU kernels':>11} | {'MFU':>4} | {'peak MiB':>8} | note")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    order = {m: i for i, m in enumerate(args.modes)}
+    for c in sorted(cells, key=lambda c: (PRECISIONS.index(c["precision"]), ALGOS.index(c["algo"]),
+                                          order.get(c["mode"], len(order)))):
         ok = c["status"] == "ok"
-        step = f"{c['step_ms']:.1f}" if ok else "-"
-        hours = f"{needed * c['step_ms'] / 1000 / 3600:.1f}" if ok else "-"
-        first = f"{c['first_update_s']:.2f}" if c.get("first_update_s") is not None else "-"
-        mem = f"{c['peak_mem_mib']:.0f}" if c.get("peak_mem_mib") else "-"
-        note = f"autocast {c.get('autocast')}" if ok else c.get("error") or ""
-        status = "PASS" if ok else c["status"]
-        print(f"| {c['algo']:<12} | {'bf16' if c['precision'] == 'bf16' else 'float32':<9} | "
-              f"{'on' if c['compile'] else 'off':<7} | {status:<6} | {first:>8} | {step:>8} | {hours:>6} | "
-              f"{mem:>8} | {note}")
+        mfu = f"{100 * c['mfu']:.0f}%" if ok and c.get("mfu") is not None else "-"
+        note = (f"autocast {c.get('autocast')}" + (f", {c['graph_breaks']} graph breaks"
+                                                   if compiled(c["mode"]) and c.get("graph_breaks") is not None else "")
+                if ok else c.get("error") or "")
+        print(f"| {c['algo']:<12} | {precision_name(c['precision']):<9} | {c['mode']:<11} | "
+              f"{'PASS' if ok else c['status']:<6} | {fmt(c.get('first_update_s'), '.2f'):>8} | "
+              f"{fmt(c['step_ms'] if ok else None, '.1f'):>8} | {fmt(c.get('h_per_1m') if ok else None, '.1f'):>6} | "
+              f"{fmt(c.get('ops') if ok else None, 'd'):>6} | {fmt(c.get('gpu_kernels') if ok else None, 'd'):>11} | "
+              f"{mfu:>4} | {fmt(c.get('peak_mem_mib') or None, '.0f'):>8} | {note}")
 
 
 def print_stack(result: dict | None) -> None:
@@ -488,12 +670,15 @@ def save_outputs(out_dir: str, work: str, report: dict) -> None:
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "gpu_check.json"), "w") as fh:
         json.dump(report, fh, indent=1, default=str)
-    for src, dst in (("cloud/metrics.jsonl", "metrics.jsonl"), ("cloud.log", "cloud.log"),
-                     ("edge-1.log", "edge-1.log"), ("learner-eager.log", "learner.log")):
+    learners = sorted(n for n in os.listdir(work) if n.startswith("learner-") and n.endswith(".log")
+                      and n != "learner-eager.log")
+    for src, dst, cap in (("cloud/metrics.jsonl", "metrics.jsonl", 8 << 20), ("cloud.log", "cloud.log", 8 << 20),
+                          ("edge-1.log", "edge-1.log", 8 << 20), ("learner-eager.log", "learner.log", 8 << 20),
+                          *((n, n, 1 << 20) for n in learners)):
         path = os.path.join(work, src)
         if os.path.exists(path):
-            with open(path, "rb") as fh:              # the last 8 MiB at most: what comes back is bounded
-                fh.seek(max(0, os.path.getsize(path) - (8 << 20)))
+            with open(path, "rb") as fh:              # its last `cap` bytes: what comes back is bounded
+                fh.seek(max(0, os.path.getsize(path) - cap))
                 data = fh.read()
             with open(os.path.join(out_dir, dst), "wb") as fh:
                 fh.write(data)
@@ -516,15 +701,27 @@ def parse(argv):
     ap.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
     ap.add_argument("--precisions", nargs="+", choices=PRECISIONS, default=None,
                     help="full: 32 bf16; smoke: 32 (bf16 autocast is CUDA-only in the Learner)")
+    ap.add_argument("--modes", nargs="+", choices=list(MODES), default=None,
+                    help="learner modes: off (every --algos), and for --compile-algos off+graphs, scan, step, "
+                         "step+graphs (+graphs: train.cuda_graphs, CUDA only); off and off+graphs run before the "
+                         "stack, the compiled ones after it in the order given (default "
+                         + " ".join(DEFAULT_MODES) + ")")
     ap.add_argument("--compile-algos", nargs="*", default=None,
-                    help="algorithms with torch.compile cells, or 'all' (full: selfdreamer; smoke: selfdreamer)")
-    ap.add_argument("--warmup", type=int, default=None)
-    ap.add_argument("--steps", type=int, default=None)
+                    help="algorithms with cells in the modes other than off, or 'all' (default: selfdreamer)")
+    ap.add_argument("--warmup", type=int, default=None, help="untimed updates per cell (full 3, smoke 1; "
+                    f"at least {GRAPH_WARMUP} with CUDA graphs)")
+    ap.add_argument("--steps", type=int, default=None, help="timed updates per cell (full 10, smoke 1)")
+    ap.add_argument("--costs", action=argparse.BooleanOptionalAction, default=None,
+                    help="ops, GPU kernels and MFU per cell (learner_step's costs; default on; --no-costs: faster)")
+    ap.add_argument("--learner-s", type=float, default=None,
+                    help="bound on the mode-off process (full 150, smoke 60)")
+    ap.add_argument("--graphs-s", type=float, default=None, help="bound on the off+graphs process (full 60, smoke 30)")
     ap.add_argument("--min-compile-s", type=float, default=None,
-                    help="a compile cell runs only if this much of the budget is left (full 75, smoke 10)")
+                    help="a compiled cell runs only if this much of the budget is left (full 75, smoke 10)")
     ap.add_argument("--compile-cap-s", type=float, default=None,
-                    help="bound on one compile cell (full: the budget left; smoke 15)")
-    ap.add_argument("--startup-s", type=float, default=None, help="bound on the cloud's start")
+                    help="bound on one compiled cell (full: the budget left; smoke 15)")
+    ap.add_argument("--startup-s", type=float, default=None,
+                    help="bound on the cloud's start, and on the edges' (full 150, smoke 90)")
     ap.add_argument("--probe-steps", type=int, default=40, help="policy steps per renderer in the render probe")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config for learner, cloud and edges")
     ap.add_argument("--cloud-set", action="append", default=[], metavar="KEY=VALUE", help="the cloud's only")
@@ -547,6 +744,9 @@ def parse(argv):
             setattr(args, key, value)
     if args.compile_algos is None:
         args.compile_algos = ["selfdreamer"]
+    args.modes = list(dict.fromkeys(args.modes or DEFAULT_MODES))
+    if args.warmup < 0 or args.steps < 1:
+        ap.error(f"--warmup {args.warmup} --steps {args.steps}: warm-up >= 0 and at least 1 timed update")
     bad = [a for a in args.compile_algos if a not in (*ALGOS, "all")]
     if bad:
         ap.error(f"--compile-algos: unknown {bad} (allowed: {', '.join(ALGOS)}, all)")
@@ -564,26 +764,28 @@ def main(argv=None) -> int:
     from selfdreamer.common.config.net import train_ratio
     cfg = load_config(args.preset, overrides=list(args.set))
     ratio, repeat = train_ratio(cfg), cfg.env.action_repeat
+    needed = MILLION / repeat * ratio
+    others = " ".join(m for m in args.modes if m != "off")
+    learner = ("no learner cells" if args.skip_learner else
+               f"learner {len(args.algos) if 'off' in args.modes else 0} algos x {args.precisions} in mode off, "
+               f"{' '.join(mode_algos(args)) or 'no algorithm'} in {others or 'no other mode'} "
+               f"({args.warmup}+{args.steps} updates)")
+    stack_text = ("no stack" if args.skip_stack else
+                  f"the cloud + {args.edges} edges ({args.render} render) for {args.e2e_s:.0f} s")
     print(f"gpu-check: {'SMOKE (cpu) ' if args.smoke else ''}preset {args.preset}, device {args.device}, budget "
-          f"{args.budget_s:.0f} s: learner {len(args.algos)} algos x {args.precisions} x compile off"
-          f"{' + on for ' + ' '.join(args.compile_algos) if args.compile_algos else ''} ({args.warmup}+{args.steps} "
-          f"updates), then the cloud + {args.edges} edges ({args.render} render) for {args.e2e_s:.0f} s; train ratio "
-          f"{ratio:g} updates/policy step, action repeat {repeat}", flush=True)
+          f"{args.budget_s:.0f} s: {learner}, then {stack_text}; train ratio {ratio:g} updates/policy step, "
+          f"action repeat {repeat}", flush=True)
     work = tempfile.mkdtemp(prefix="sd-gpu-check-")
     report = {"environment": env, "args": vars(args), "work": work, "train_ratio": ratio, "action_repeat": repeat}
     cells: list[dict] = []
-    stack = None
-    for p in (p for p in PRECISIONS if p not in args.precisions and not args.skip_learner):
-        why = ("not in --precisions: bf16 autocast is CUDA-only in the Learner (cloud/learn/learner.py), so on "
-               f"{args.device} a bf16 cell would time float32 again" if not args.device.startswith("cuda")
-               else "not in --precisions")
-        for algo in args.algos:
-            checks.add("SKIP", cell_name(algo, p, False), why)
+    stack = best = None
     try:
-        stack_reserve = 0.0 if args.skip_stack else args.e2e_s + args.stack_overhead_s
         if not args.skip_learner:
-            bound = min(args.learner_s, max(10.0, budget.left() - stack_reserve - SUMMARY_S))
-            cells += run_learner(args, work, args.algos, args.precisions, False, bound, "eager", checks)
+            skip_unplanned(args, checks)
+            if not args.device.startswith("cuda"):
+                cells += no_cuda_graphs(args, checks)
+            reserve = 0.0 if args.skip_stack else args.e2e_s + args.stack_overhead_s
+            cells += run_uncompiled(args, work, budget, checks, reserve, needed)
         if not args.skip_stack:
             report["render_probe"] = render_probe(args, work, checks)
             if report["render_probe"] is not None:
@@ -594,9 +796,11 @@ def main(argv=None) -> int:
             else:
                 checks.add("SKIP", "stack", "the render probe failed: edges cannot render here")
         if not args.skip_learner:
-            cells += run_compile_cells(args, work, budget, checks)
+            cells += run_compile_cells(args, work, budget, checks, needed)
+            report["best"] = best = fastest(args, cells)
+            print_tables(args, env, cells, ratio, repeat)
+            print_fastest(args, best)
         report["learner_cells"] = cells
-        print_tables(args, env, cells, ratio, repeat)
         print_stack(stack)
     finally:
         CHILDREN.close()                         # an exception on the way: nothing stays behind
@@ -608,7 +812,11 @@ def main(argv=None) -> int:
             shutil.rmtree(work, ignore_errors=True)
     passed, failed, skipped = checks.count("PASS"), checks.count("FAIL"), checks.count("SKIP")
     print(f"\ngpu-check: {passed} passed, {failed} failed, {skipped} skipped in {budget.used():.0f} s "
-          f"(budget {args.budget_s:.0f} s){'; JSON and logs in ' + args.out if args.out else ''}", flush=True)
+          f"(budget {args.budget_s:.0f} s)"
+          + (f"; best learner cell {best['algo']} {precision_name(best['precision'])} mode={best['mode']} "
+             f"{best['step_ms']:.1f} ms/update = {best['h_per_1m']:.2f} h per 1M env steps"
+             if best and best.get("mode") else "")
+          + (f"; JSON and logs in {args.out}" if args.out else ""), flush=True)
     return 1 if failed else 0
 
 

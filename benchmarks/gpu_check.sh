@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# The GPU path checked in one prepared, time-bounded run (issue 10): the learner table (4 algorithms,
-# paper preset, float32 and bf16 autocast, torch.compile where the budget allows, every loss finite),
-# the paper cloud (--device cuda) with 8 real edges for 3 minutes, and hours per 1M env steps.
+# The GPU path checked in one prepared, time-bounded run (issues 10 and 18): the learner cells
+# (paper preset, float32 and bf16 autocast; mode off = eager for the 4 algorithms, then for selfdreamer
+# off+graphs = eager in CUDA graphs, and in the budget left step+graphs and step = compiled whole, with
+# and without CUDA graphs; every loss finite; ms/update, compile seconds, ops, GPU kernels, MFU, peak
+# memory and hours per 1M env steps per cell, the fastest mode and precision recommended), the paper
+# cloud (--device cuda) with 8 real edges for 3 minutes once they are up, and hours per 1M env steps.
 #
 #   bash benchmarks/gpu_check.sh                 # on a machine with CUDA: the full check, < 8 minutes
 #   bash benchmarks/gpu_check.sh --smoke         # the CPU version (also the default without CUDA), ~1.5 min
+#                                                #   (CUDA-graph cells SKIP there with the reason)
 #   bash benchmarks/gpu_check.sh --prepare       # HERE, with network: .whl/ and .gl/ for a machine without
 #   bash benchmarks/gpu_check.sh --help          # every option of benchmarks/gpu_check.py
 #
@@ -68,15 +72,15 @@ EOF
 
 case "${1:-}" in
   --prepare) prepare; exit $? ;;
-  -h|--help) sed -n '2,17p' "$0"; echo; ;;
+  -h|--help) sed -n '2,22p' "$0"; echo; ;;
 esac
 
 # ---------------------------------------------------------------- which Python, which code
 if [ -n "${PYTHON:-}" ]; then PY="$PYTHON"
 elif [ -x "$REPO/.venv/bin/python" ]; then PY="$REPO/.venv/bin/python"
 else PY="$(command -v python3 || command -v python)"; fi
-if ! "$PY" -c 'import torch' 2>/dev/null; then
-  say "FAIL setup: $PY cannot import torch (set PYTHON=/path/to/python with PyTorch)"; exit 1
+if ! "$PY" -c 'import importlib.util as u, sys; sys.exit(u.find_spec("torch") is None)' 2>/dev/null; then
+  say "FAIL setup: $PY has no torch (set PYTHON=/path/to/python with PyTorch)"; exit 1
 fi
 TMP_ROOT="$(mktemp -d "${TMPDIR:-/tmp}/sd-gpu-check-env.XXXXXX")"
 trap 'rm -rf "$TMP_ROOT"' EXIT

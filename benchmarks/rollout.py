@@ -33,8 +33,8 @@ def random_episode(env, rng: np.random.Generator, edge_id: str = "edge", run_id:
     """One episode of random actions in the edge's EpisodeRecorder (kept frames only, policy
     version -1); `.chunks(chunk_steps)` cuts it as the edge's uplink does, `.steps` counts its
     steps, the reset included."""
-    rec = EpisodeRecorder(EpisodeMeta(run_id, edge_id, env.task, env.period, env.phase), env.action_dim,
-                          env.image_shape)
+    rec = EpisodeRecorder(EpisodeMeta(run_id, edge_id, env.task, env.period, env.phase, mask=env.mask),
+                          env.action_dim, env.image_shape)
     for step in random_steps(env, rng):
         rec.add(step, policy_version=-1)
     return rec

@@ -29,12 +29,16 @@ it starts ranks 1..N-1 as this same program on 127.0.0.1 and alone opens the Zen
 ingests, publishes and checkpoints; the others only sample, train and write their own stats rows
 to <logdir>/ranks/<rank>/metrics.jsonl (follower.py). Under torchrun (RANK and WORLD_SIZE set) every process runs this program, the
 group is torchrun's and rank 0's resolved config is handed to the rest. A rank that dies stops the
-group: exit 1 with one line naming the rank; a restart resumes from the last checkpoint.
+group: exit 1 with one line naming the rank; a restart resumes from the last checkpoint. Before
+training every rank checks that it sees rank 0's store at its own --logdir (storetoken.py: a
+token rank 0 writes there at start; across machines --logdir must be on a shared filesystem);
+when one does not, every rank exits 1 with one line naming the path.
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
     if argv[:1] == ["config"]:
         return print_config(argv[1:])
     args = parse_args(argv)
-    from . import ranks                              # torch: imported after --help has answered
+    from . import ranks, storetoken                  # torch: imported after --help has answered
     try:
         placement = ranks.from_env()                 # torchrun's ranks, or a rank our rank 0 spawned
     except ValueError as exc:
@@ -150,6 +154,8 @@ def main(argv=None) -> int:
         ranks.check_devices(cfg.train.device, placement.local_world if placement else cfg.cloud.learners)
         if resumed:
             log.info("resuming the run in %s with its saved config.yaml", cfg.cloud.logdir)
+        store_root = os.path.join(cfg.cloud.logdir, "store")
+        token = storetoken.write_token(store_root) if cfg.cloud.learners > 1 else None   # the ranks check it
     except (ConfigError, ValueError, TransportError, OSError) as exc:
         if lock is not None:
             lock.release()
@@ -169,6 +175,7 @@ def main(argv=None) -> int:
             group = ranks.start(cfg.cloud.learners, argv, device, cfg.cloud.learner_timeout_s,
                                 on_failure=lambda _: stop.set(), placement=placement)
             group.share_config(cfg)
+            storetoken.agree(group, store_root, token, storetoken.wait_of(cfg))   # NotShared: every rank stops
         with Transport.open(spec, stop) as net:
             log.info("zenoh %s session: listen %s connect %s", spec.mode, list(spec.listen), list(spec.connect))
             server = CloudServer(cfg, net, cfg.cloud.logdir, device, cfg.cloud.workers, stop,
@@ -179,6 +186,10 @@ def main(argv=None) -> int:
                 return code
             finally:
                 server.close()
+    except storetoken.NotShared as exc:            # the other ranks stop too, each with this line
+        clean = True
+        print(f"selfdreamer-cloud: {exc}", file=sys.stderr, flush=True)
+        return 1
     except ranks.RankFailure as exc:
         return rank_failed(group, str(exc))
     except TransportError as exc:
@@ -223,6 +234,7 @@ def rank_failed(group, message: str) -> int:
 def follower_main(args, placement) -> int:
     """A learner rank > 0 (spawned by rank 0, or by torchrun): no session, training and its stats rows only."""
     from . import ranks
+    from .storetoken import NotShared
     for sig in (signal.SIGTERM, signal.SIGINT):      # rank 0 decides when the group stops
         signal.signal(sig, signal.SIG_IGN)
     ranks.watch_parent(f"learner rank {placement.rank}")
@@ -232,14 +244,18 @@ def follower_main(args, placement) -> int:
         check_device(device)
     except (ConfigError, ValueError) as exc:
         return cli.fail("selfdreamer-cloud", exc)
-    from .follower import follow
+    from .follower import check_store, follow
     try:
         group = ranks.Group(placement.rank, placement.world, device, cfg.cloud.learner_timeout_s,
                             local_world=placement.local_world)
-        cfg = group.share_config()
-        code = follow(cfg, group, device)
+        own_logdir, cfg = cfg.cloud.logdir, group.share_config()   # this node's view of the store: its own --logdir
+        check_store(cfg, group, own_logdir)
+        code = follow(cfg, group, device, own_logdir)
         group.close(clean=True)
         return code
+    except NotShared as exc:
+        print(f"selfdreamer-cloud: {exc}", file=sys.stderr, flush=True)
+        return 1
     except Exception as exc:
         log.debug("learner rank %d failed", placement.rank, exc_info=True)
         print(f"selfdreamer-cloud: learner rank {placement.rank}: {type(exc).__name__}: {first_line(exc)}",

@@ -1,13 +1,18 @@
 """A learner rank > 0: trains on batches of its own, in step with rank 0, and reports how it does.
 
-    code = follow(cfg, group, device)          # 0 once rank 0 says STOP
+    check_store(cfg, group, logdir)            # first: NotShared when this rank does not see rank 0's store
+    code = follow(cfg, group, device, logdir)  # 0 once rank 0 says STOP
 
 It opens no Zenoh session and serves, publishes and checkpoints nothing. It samples from the
-durable chunk store that rank 0's ingest writes (its own batch workers, or threads with
---workers 0; seed train.seed + rank), seeing new chunks as the store grows. It follows rank 0's
-control messages (ranks.py): SYNC takes rank 0's learner state (its own noise RNG stays its own,
-seeded by ranks.rank_seed), UPDATE runs one Learner.update on its next batch, whose optimisers
-average the gradients over the ranks, STOP ends it. SIGINT and SIGTERM are ignored: rank 0
+durable chunk store that rank 0's ingest writes, at `<logdir>/store` (this rank's own --logdir:
+on another machine, the same folder through a shared filesystem, perhaps at another mount
+point), with its own batch workers (or threads with --workers 0; seed train.seed + rank), seeing
+new chunks as the store grows. Before anything else it checks that this store is rank 0's
+(check_store, storetoken.py: rank 0's token must be in it within cloud.store_wait_s; NotShared,
+one line naming the path, on every rank otherwise). It follows rank 0's control messages
+(ranks.py): SYNC takes rank 0's learner state (its own noise RNG stays its own, seeded by
+ranks.rank_seed), UPDATE runs one Learner.update on its next batch, whose optimisers average the
+gradients over the ranks, STOP ends it. SIGINT and SIGTERM are ignored: rank 0
 decides when the group stops (a Ctrl-C reaches every process of the terminal).
 
 Every cloud.stats_every_s, and once at STOP, it writes a stats row with the learner fields of
@@ -26,6 +31,7 @@ from .learn import Learner
 from .ranks import STOP, SYNC, UPDATE, Group, rank_seed
 from .sampler import batch_source
 from .store import ChunkStore
+from .storetoken import agree, wait_of
 from .telemetry.recorder import LearnerMeter, Recorder
 
 log = logging.getLogger(__name__)
@@ -38,13 +44,21 @@ def rank_logdir(logdir: str, rank: int) -> str:
     return os.path.join(logdir, "ranks", str(rank))
 
 
-def follow(cfg, group: Group, device: str) -> int:
+def check_store(cfg, group: Group, logdir: str) -> None:
+    """Whether this rank's store at `logdir` (its own --logdir) is rank 0's: rank 0 checks in too
+    (storetoken.agree), and every rank raises NotShared when one does not see it."""
+    agree(group, os.path.join(logdir, "store"), None, wait_of(cfg))
+
+
+def follow(cfg, group: Group, device: str, logdir: str | None = None) -> int:
+    """Train in step with rank 0 until it says STOP; `logdir`: this rank's own (default cloud.logdir, rank 0's)."""
+    logdir = cfg.cloud.logdir if logdir is None else logdir
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
-    store = ChunkStore(os.path.join(cfg.cloud.logdir, "store"))
+    store = ChunkStore(os.path.join(logdir, "store"))
     batches = batch_source(cfg, store, cfg.cloud.workers, cfg.train.seed + group.rank,
                            copies=group.local_world)
-    recorder = Recorder.of(cfg, rank_logdir(cfg.cloud.logdir, group.rank))
+    recorder = Recorder.of(cfg, rank_logdir(logdir, group.rank))
     meter = LearnerMeter()
     learner: Learner | None = None
 

@@ -6,6 +6,7 @@
     group.average_(grads)            # in place: the mean over the ranks, what DDP's all-reduce gives
     op, action_dim, updates = group.control(op, action_dim, updates)   # rank 0 decides, all hear it
     state = group.broadcast_state(state)                    # rank 0's learner state, to every rank
+    parts = group.all_gather_bytes(data, size)              # every rank's few bytes (storetoken.py's verdicts)
     group.close(clean=True)
 
 The group: torch.distributed with gloo on CPU and NCCL on CUDA (one GPU per rank, cuda:LOCAL_RANK)
@@ -36,6 +37,10 @@ exits it calls `on_failure` (the cloud stops without a final checkpoint and exit
 rank) and, should the main thread not get out within GRACE_S, kills the rest and exits 1 itself.
 Ranks > 0 exit when their parent goes (watch_parent). The store is durable and checkpoints are
 rank 0's, so a restart resumes from the last checkpoint with every acknowledged chunk.
+
+Ranks > 0 read the store themselves, so before training every rank checks that it sees rank 0's
+(storetoken.py: a token rank 0 writes there at start); when one does not, every rank stops at
+once with one line naming the path.
 """
 from __future__ import annotations
 
@@ -191,6 +196,23 @@ class Group:
                else torch.empty(n, dtype=torch.uint8))
         dist.broadcast(buf, 0, group=self._ctl)
         return data if self.main else buf.numpy().tobytes()
+
+    def all_gather_bytes(self, data: bytes, size: int) -> list[bytes]:
+        """Every rank's `data` (at most `size` bytes, the same `size` on every rank), by rank."""
+        if len(data) > size:
+            raise ValueError(f"learner rank {self.rank}: {len(data)} bytes to gather, more than {size}")
+        mine = torch.zeros(size + 8, dtype=torch.uint8)
+        mine[:8] = torch.tensor([len(data)], dtype=torch.int64).view(torch.uint8)
+        if data:
+            mine[8:8 + len(data)] = torch.frombuffer(bytearray(data), dtype=torch.uint8)
+        out = [torch.empty_like(mine) for _ in range(self.world)]
+        dist.all_gather(out, mine, group=self._ctl)
+        return [t[8:8 + min(size, int(t[:8].view(torch.int64).item()))].numpy().tobytes() for t in out]
+
+    def expect_exit(self) -> None:
+        """Rank 0 of our spawn: the ranks are about to exit on their own (not a failure to report)."""
+        if self.children is not None:
+            self.children.expect_exit()
 
     def broadcast_state(self, state: dict | None) -> dict:
         """Rank 0's learner state on every rank: tensors, numbers and dicts (torch.save), read

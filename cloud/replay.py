@@ -2,9 +2,12 @@
 
 Only kept frames are held (memory grows with 1/P). A masked step i is padded with the frame of the
 last kept step <= i (Algorithm 1: o_t <- o_{t-1} when t mod P != 1; the rule and the padding index
-are protocol/masking.py's). Because chunks start on kept steps, every step of a contiguous run
-from the episode's start has such a frame, even when a sampled sequence starts on a masked step
-(we look back before the window) or spans chunks.
+are protocol/masking.py's), under either rule a chunk's `mask` names: "period" (the frames sit in
+kept-slot order) or "adaptive" (the edge's judge chose the steps; the frames sit at their step).
+Each chunk, when added, writes for its steps the slot of the frame they are padded with and
+whether they kept their own (the batch's `kept`, what agent.mask_aware reads). Because chunks
+start on kept steps, every step of a contiguous run from the episode's start has such a frame,
+even when a sampled sequence starts on a masked step (we look back before the window) or spans chunks.
 
 Chunks of one episode may arrive in any order; an episode is sampled only over the contiguous run
 of present steps that starts at its first step. Sampling follows the reference: a uniform episode
@@ -37,7 +40,7 @@ import zstandard
 from selfdreamer.common.config.train import AUTO, TrainConfig, parse_replay_capacity
 from selfdreamer.protocol import EpisodeChunk, ProtocolError, decode
 from selfdreamer.protocol.codec import ALIGN, ENVELOPE, ENVELOPE_SIZE
-from selfdreamer.protocol.masking import is_kept, kept_slot, kept_steps
+from selfdreamer.protocol.masking import adaptive_problem, kept_slot, kept_steps, pad_positions
 from selfdreamer.protocol.messages import MAX_ACTION_DIM
 
 log = logging.getLogger(__name__)
@@ -92,7 +95,9 @@ class ReplayMemory:
         env.image_size frames at env.mask_period). Logs the bound, and warns when the replay
         cannot hold train.steps (the oldest episodes will leave memory; the store keeps them)."""
         train, env = cfg.train, cfg.env
-        shape, period = (env.image_size, env.image_size, 3), env.mask_period
+        # adaptive: a frame at least every max gap steps (max_bytes bounds what more it keeps)
+        shape = (env.image_size, env.image_size, 3)
+        period = env.mask_period if env.mask == "period" else env.mask_max_gap
         value = parse_replay_capacity(train.replay_capacity)
         if value == AUTO:
             memory = cls.auto_for(shape, period, train.replay_compressed, copies, phys_bytes)
@@ -183,8 +188,10 @@ def _pack(chunk: EpisodeChunk, raw, cctx, dctx) -> _Packed:
 
 
 class _Episode:
-    """One episode's arrays, allocated at its first chunk; frames indexed by kept slot (decoded:
-    one array; compressed: each chunk's _Packed, and for every slot its chunk and index there)."""
+    """One episode's arrays, allocated at its first chunk; frames indexed by slot (decoded: one
+    array; compressed: each chunk's _Packed, and for every slot its chunk and index there). Period
+    rule: slot = index among the episode's kept steps; adaptive: slot = the step itself (np.empty
+    leaves the slots of masked steps unbacked, as it does those of unreceived chunks)."""
 
     def __init__(self, chunk: EpisodeChunk, order: int, compressed: bool):
         self.episode_id = chunk.episode_id
@@ -192,23 +199,29 @@ class _Episode:
         self.order = order
         self.steps = int(chunk.episode_steps)
         self.period, self.phase = int(chunk.period), int(chunk.phase)
+        self.mask = chunk.mask
         self.task = chunk.task
         self.action_dim = int(chunk.actions.shape[1])
         self.frame_shape = tuple(chunk.frames.shape[1:])
-        self.kept = kept_steps(0, self.steps, self.period, self.phase).astype(np.int64)
-        if not len(self.kept):
-            raise ValueError(f"episode {self.episode_id}: no kept step in {self.steps} steps "
-                             f"(period {self.period}, phase {self.phase})")
-        self.base = int(self.kept[0])              # runs start here (step 0 unless phase > 0)
+        if self.mask == "period":
+            kept = kept_steps(0, self.steps, self.period, self.phase)
+            if not len(kept):
+                raise ValueError(f"episode {self.episode_id}: no kept step in {self.steps} steps "
+                                 f"(period {self.period}, phase {self.phase})")
+            self.base, slots = int(kept[0]), len(kept)   # runs start here (step 0 unless phase > 0)
+        else:
+            self.base, slots = 0, self.steps             # the adaptive rule keeps step 0
         self.frames = None
         if compressed:
             self.packs: dict[int, _Packed] = {}
-            self.slot_chunk = np.full(len(self.kept), -1, np.int32)
-            self.slot_index = np.zeros(len(self.kept), np.int32)
+            self.slot_chunk = np.full(slots, -1, np.int32)
+            self.slot_index = np.zeros(slots, np.int32)
         else:
             # np.empty pages are only backed once written, so unreceived chunks cost no memory.
-            self.frames = np.empty((len(self.kept), *self.frame_shape), np.uint8)
-        self.frame_present = np.zeros(len(self.kept), bool)
+            self.frames = np.empty((slots, *self.frame_shape), np.uint8)
+        self.frame_present = np.zeros(slots, bool)
+        self.source = np.full(self.steps, -1, np.int32)  # step -> slot of the frame it is padded with
+        self.kept_flag = np.zeros(self.steps, bool)      # step -> its own frame was kept
         self.action = np.zeros((self.steps, self.action_dim), np.float32)
         self.reward = np.zeros(self.steps, np.float32)
         self.discount = np.ones(self.steps, np.float32)
@@ -219,11 +232,11 @@ class _Episode:
 
     def check(self, chunk: EpisodeChunk) -> None:
         got = (int(chunk.episode_steps), int(chunk.period), int(chunk.phase), chunk.task,
-               int(chunk.actions.shape[1]), tuple(chunk.frames.shape[1:]))
-        want = (self.steps, self.period, self.phase, self.task, self.action_dim, self.frame_shape)
+               int(chunk.actions.shape[1]), tuple(chunk.frames.shape[1:]), chunk.mask)
+        want = (self.steps, self.period, self.phase, self.task, self.action_dim, self.frame_shape, self.mask)
         if got != want:
             raise ValueError(f"episode {self.episode_id} chunk {chunk.chunk_index}: (steps, period, "
-                             f"phase, task, action_dim, frame_shape) = {got}, earlier chunks had {want}")
+                             f"phase, task, action_dim, frame_shape, mask) = {got}, earlier chunks had {want}")
         first, count = int(chunk.first_step), len(chunk.rewards)
         if first < 0 or first + count > self.steps:
             raise ValueError(f"episode {self.episode_id} chunk {chunk.chunk_index}: steps "
@@ -231,6 +244,12 @@ class _Episode:
         if self.present[first:first + count].any():
             raise ValueError(f"episode {self.episode_id} chunk {chunk.chunk_index}: steps "
                              f"[{first}, {first + count}) overlap steps already stored")
+        if self.mask == "adaptive":                    # decode checked it; a chunk built in memory may not be
+            problem = adaptive_problem(chunk.kept_index, first, count, self.period)
+            if problem or len(chunk.frames) != len(chunk.kept_index):
+                raise ValueError(f"episode {self.episode_id} chunk {chunk.chunk_index}: kept_index "
+                                 f"{problem or 'and frames differ in length'}")
+            return
         want_kept = kept_steps(first, count, self.period, self.phase)
         if not np.array_equal(np.asarray(chunk.kept_index, np.int64), want_kept) \
                 or len(chunk.frames) != len(want_kept):
@@ -246,7 +265,11 @@ class _Episode:
         self.reward[sl] = chunk.rewards
         self.discount[sl] = chunk.discounts
         self.present[sl] = True
-        slots = kept_slot(np.asarray(chunk.kept_index, np.int64), self.period, self.phase)
+        kept_index = np.asarray(chunk.kept_index, np.int64)
+        slots = kept_slot(kept_index, self.period, self.phase) if self.mask == "period" else kept_index
+        # the slot each step is padded from: >= 0, as a chunk starts on a kept step
+        self.source[sl] = slots[pad_positions(kept_index, np.arange(first, first + count))]
+        self.kept_flag[kept_index] = True
         if self.frames is not None:
             self.frames[slots] = chunk.frames
         else:
@@ -289,7 +312,7 @@ class _Episode:
         assert out["image"].shape == (length, *self.frame_shape) and out["action"].shape == (length, self.action_dim), \
             (out["image"].shape, out["action"].shape, self.episode_id, self.frame_shape, self.action_dim)
         idx = np.arange(start, start + length)
-        slots = kept_slot(idx, self.period, self.phase)             # last kept step <= i
+        slots = self.source[start:start + length]                  # the slot of the last kept step <= i
         if self.frames is not None:
             np.take(self.frames, slots, axis=0, out=out["image"], mode="clip")   # clip: unbuffered
         else:
@@ -305,7 +328,7 @@ class _Episode:
         out["reward"][...] = self.reward[start:start + length]
         out["discount"][...] = self.discount[start:start + length]
         out["is_first"][...] = idx == self.base
-        out["kept"][...] = is_kept(idx, self.period, self.phase)
+        out["kept"][...] = self.kept_flag[start:start + length]
 
     def window(self, start: int, length: int, chunk_frames=None) -> dict[str, np.ndarray]:
         out = self.empty(length)
@@ -329,24 +352,37 @@ RECENT_S = 600.0               # an edge that added a chunk this recently counts
 @dataclass(frozen=True)
 class EdgeShare:
     """train.max_edge_share, resolved: no edge's episodes are more than `cap` of a batch in
-    expectation, or (`times` > 0) more than `times` x an equal share among the edges that added a
-    chunk in the last RECENT_S seconds. Below that cap sampling stays uniform over episodes (today's
+    expectation, nor (`times` > 0) more than `times` x an equal share among the edges that added a
+    chunk in the last RECENT_S seconds, nor (`over` > 0) more than an equal share plus `over`
+    (the secure default: min(2 / edges, 1 / edges + 0.05), so with two edges a flooder gets at
+    most 55% of a batch, with twenty or more twice an equal share). Below that cap sampling stays uniform over episodes (today's
     proportional sampling: an edge with twice the episodes gets twice the rows); above it the
     edge's episodes are drawn less often and the excess goes, proportionally, to the other edges
     (water filling). A cap under 1 / (edges) is met as closely as it can be: equal shares."""
     cap: float = 1.0
     times: float = 0.0
+    over: float = 0.0
 
     @classmethod
     def of(cls, cfg) -> "EdgeShare":
         value = str(cfg.train.max_edge_share).strip().lower()
         if value == "auto":
-            return cls(1.0, 2.0) if cfg.transport.secure else cls()
+            return cls(1.0, 2.0, 0.05) if cfg.transport.secure else cls()
         return cls(float(value))
+
+    def cap_for(self, recent: int) -> float:
+        """The share one edge may have with `recent` edges sending."""
+        n = max(1, recent)
+        cap = self.cap
+        if self.times > 0:
+            cap = min(cap, self.times / n)
+        if self.over > 0:
+            cap = min(cap, 1.0 / n + self.over)
+        return cap
 
     def weights(self, edges: list[str], recent: int) -> np.ndarray | None:
         """Per-episode probabilities for episodes of `edges` (one id per episode); None: uniform."""
-        cap = min(self.cap, self.times / max(1, recent)) if self.times > 0 else self.cap
+        cap = self.cap_for(recent)
         if cap >= 1.0 or not edges:
             return None
         ids, inverse, counts = np.unique(np.asarray(edges, dtype=object).astype(str), return_inverse=True,

@@ -72,6 +72,7 @@ class CloudServer:
         self.checkpointer = Checkpointer(cfg, logdir, self.space)
         self.batches = batch_source(cfg, self.store, workers, cfg.train.seed,
                                     copies=1 if group is None else group.local_world, stop=stop)
+        self._ahead: dict | None = None       # CUDA: the next update's batch, already copying to the device
         self.pool = WorkerPool.of(cfg, workers, self.store.root, space=self.space)
         self.limiter = RateLimiter.of(cfg)
         self.ranks = RankControl(group)
@@ -148,7 +149,9 @@ class CloudServer:
             self.stop.wait(0.02)
             return False
         t0 = time.perf_counter()
-        batch = self.batches.get(timeout=0.1)
+        batch, self._ahead = self._ahead, None
+        if batch is None:
+            batch = self.batches.get(timeout=0.1)
         if batch is None:
             self.meter.waited(time.perf_counter() - t0)
             kind, why = starving(self.batches.counters(), self.cfg.train.length)
@@ -160,7 +163,12 @@ class CloudServer:
         if self.learner is None:
             self._build_learner(int(batch["action"].shape[-1]))
         self.ranks.before_update(self.learner)
-        self.meter.update(self.learner, batch)
+        if self.meter.compiling(self.learner):
+            log.info("%s", self.meter.waiting)
+            self.publish_stats()                  # the progress line says so before the long first update
+        if self.learner.device.type == "cuda":     # the next batch's copy overlaps this update
+            self._ahead = self.batches.get(timeout=0.0)
+        self.meter.update(self.learner, batch, next_batch=self._ahead)
         return True
 
     def _refresh_store(self) -> None:

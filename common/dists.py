@@ -60,17 +60,17 @@ class TanhNormal:
         self.mean = mean.float()
         self.std = std.float()
 
-    def _pre(self, n: int | None) -> torch.Tensor:
+    def _pre(self, n: int | None, generator: torch.Generator | None = None) -> torch.Tensor:
         shape = self.mean.shape if n is None else (n, *self.mean.shape)
-        eps = torch.randn(shape, device=self.mean.device, dtype=self.mean.dtype)
+        eps = torch.randn(shape, device=self.mean.device, dtype=self.mean.dtype, generator=generator)
         return self.mean + self.std * eps
 
     def _log_prob_pre(self, x: torch.Tensor) -> torch.Tensor:
         return (normal_log_prob(x, self.mean, self.std) - tanh_log_det(x)).sum(-1)
 
-    def rsample(self) -> torch.Tensor:
-        """A reparameterised sample in (-1, 1)."""
-        return torch.tanh(self._pre(None))
+    def rsample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """A reparameterised sample in (-1, 1) (from torch's global RNG, or `generator`)."""
+        return torch.tanh(self._pre(None, generator))
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
         y = action.float().clamp(-ATANH_CLIP, ATANH_CLIP)
@@ -89,9 +89,10 @@ class TanhNormal:
         return (base + tanh_log_det(x).mean(0)).sum(-1)
 
     @torch.no_grad()
-    def mode(self, n: int) -> torch.Tensor:
-        """The sample with the highest log-prob among n (the reference's SampleDist.mode)."""
-        x = self._pre(n)                                   # (n, ..., A)
+    def mode(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The sample with the highest log-prob among n (the reference's SampleDist.mode); the n
+        draws from torch's global RNG, or `generator`."""
+        x = self._pre(n, generator)                        # (n, ..., A)
         best = self._log_prob_pre(x).argmax(0)             # (...)
         index = best[None, ..., None].expand(1, *x.shape[1:])
         return torch.tanh(torch.gather(x, 0, index)[0])

@@ -77,15 +77,17 @@ def _as_tensor(x, device, name: str) -> torch.Tensor:
 
 
 @torch.no_grad()
-def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool, kept=None
-                ) -> tuple[Carry, np.ndarray]:
+def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool, kept=None,
+                generator: torch.Generator | None = None) -> tuple[Carry, np.ndarray]:
     """One acting step for a batch of B environments.
 
     obs: uint8 (B, H, W, 3), the padded observation; is_first: bool (B,), true on an episode's
     first step; sample: True draws from the actor (training), False takes its mode (evaluation).
     kept: bool (B,), whether each step's frame was kept (read only by a mask-aware policy, which
     then needs it: at a masked step it takes the prior instead of reading the padded frame).
-    Returns the new carry and the action as float32 numpy (B, A) in [-1, 1]."""
+    generator: draw the latent samples and the action from it instead of torch's global RNG
+    (evaluation acts on its own, seeded from its eval seed, so it neither shifts nor depends on
+    what training drew). Returns the new carry and the action as float32 numpy (B, A) in [-1, 1]."""
     obs = _as_tensor(obs, policy.device, "obs")
     size = policy.encoder.image_size
     if obs.dtype != torch.uint8 or obs.ndim != 4 or tuple(obs.shape[1:]) != (size, size, 3):
@@ -101,7 +103,7 @@ def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool
     keep = (~first).float()[:, None]
     state = map_state(lambda x: x * keep, carry.state)
     embed = policy.encoder(preprocess_image(obs))
-    post = policy.rssm.obs_step(state, carry.action * keep, embed, sample=True)
+    post = policy.rssm.obs_step(state, carry.action * keep, embed, sample=True, generator=generator)
     if policy.mask_aware:
         if kept is None:
             raise ValueError("kept: a mask-aware policy (agent.mask_aware) needs each step's kept flag")
@@ -110,8 +112,8 @@ def policy_step(policy: Policy, carry: Carry | None, obs, is_first, sample: bool
             raise ValueError(f"kept: expected shape ({B},), got {tuple(kept.shape)}")
         masked = (~kept & ~first)[:, None]                       # a first step reads its frame always
         if masked.any():
-            prior = policy.rssm.img_step(state, carry.action * keep, sample=True)
+            prior = policy.rssm.img_step(state, carry.action * keep, sample=True, generator=generator)
             post = map2(lambda p, q: torch.where(masked, q, p), post, prior)
     dist = policy.actor(policy.rssm.get_feat(post))
-    action = dist.rsample() if sample else dist.mode(policy.actor.mode_samples)
+    action = dist.rsample(generator) if sample else dist.mode(policy.actor.mode_samples, generator)
     return Carry(post, action), action.float().cpu().numpy()

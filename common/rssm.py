@@ -126,21 +126,27 @@ class RSSM(nn.Module):
         return mean, self.prior_stats(deter)[1].detach()
 
     @staticmethod
-    def _sample(mean, std, sample: bool) -> torch.Tensor:
-        return mean + std * torch.randn_like(mean) if sample else mean
+    def _sample(mean, std, sample: bool, generator: torch.Generator | None = None) -> torch.Tensor:
+        """A draw (torch's global RNG, or `generator`: evaluation acts on one of its own), or the mean."""
+        if not sample:
+            return mean
+        noise = torch.randn_like(mean) if generator is None else \
+            torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        return mean + std * noise
 
     # -- public steps
-    def img_step(self, prev: State, action: torch.Tensor, sample: bool = True) -> State:
+    def img_step(self, prev: State, action: torch.Tensor, sample: bool = True,
+                 generator: torch.Generator | None = None) -> State:
         deter = self._recurrent(prev.stoch, prev.deter, self._action_part(action))
         mean, std = self.prior_stats(deter)
-        return State(mean, std, self._sample(mean, std, sample), deter)
+        return State(mean, std, self._sample(mean, std, sample, generator), deter)
 
     def obs_step(self, prev: State, action: torch.Tensor, embed: torch.Tensor,
-                 sample: bool = True) -> State:
+                 sample: bool = True, generator: torch.Generator | None = None) -> State:
         """The posterior after `action` (which led to the observation that gave `embed`)."""
         deter = self._recurrent(prev.stoch, prev.deter, self._action_part(action))
         mean, std = self._post_stats(deter, self._embed_part(embed))
-        return State(mean, std, self._sample(mean, std, sample), deter)
+        return State(mean, std, self._sample(mean, std, sample, generator), deter)
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
                 state: State | None = None, kept: torch.Tensor | None = None) -> tuple[State, State]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import selectors
 import signal
 import socket
@@ -21,10 +22,37 @@ import threading
 import time
 
 
+_handed: set[int] = set()             # ports this process handed out from SD_PORT_RANGE
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    """A TCP port free on `host` now. With SD_PORT_RANGE=LO-HI in the environment (the test suite
+    gives each parallel worker its own range, tests/conftest.py) it is drawn from that range and
+    never handed out twice by one process, so that parallel callers cannot pick the same port
+    between one's choice and its bind; otherwise the kernel picks it."""
+    span = os.environ.get("SD_PORT_RANGE")
+    if not span:
+        with socket.socket() as s:
+            s.bind((host, 0))
+            return s.getsockname()[1]
+    try:
+        lo, hi = (int(x) for x in span.split("-"))
+        assert 1024 <= lo <= hi <= 65535
+    except (ValueError, AssertionError):
+        raise ValueError(f"SD_PORT_RANGE={span!r}: expected LO-HI, 1024 <= LO <= HI <= 65535") from None
+    rng = random.Random()
+    for _ in range(4 * (hi - lo + 1)):
+        port = rng.randint(lo, hi)
+        if port in _handed:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+        _handed.add(port)
+        return port
+    raise OSError(f"no free port left in SD_PORT_RANGE={span}")
 
 
 def _split(addr: str) -> tuple[str, int]:

@@ -11,7 +11,8 @@ The schedule, in env steps (simulator steps) like the reference:
      after pretraining, and at the end) train.eval_eps episodes with the policy's mode on the eval
      environment (the eval background folder), fresh episodes each time: the eval env is seeded
      by (train.eval_seed, this loop's edge id, the env step), edge/process.py eval_seed, so a run
-     with the same seeds evaluates on the same episodes again.
+     with the same seeds evaluates on the same episodes again. Evaluation acts on a torch.Generator
+     of its own seeded with that eval seed (edge/actor.py act_seed), never on torch's global RNG.
 The episodes are played by the edge's own Actor (edge/actor.py) on the learner's policy, and
 every finished training episode goes the distributed cloud's way: its chunks are encoded, then,
 in place of the outbox and the uplink, decoded and validated (the cloud's ingest rules), written
@@ -27,16 +28,30 @@ row per evaluation, and a kind "summary" row at the end. An interrupted episode 
 only what the store holds. The episodes stored after the last checkpoint are kept but the updates
 made on them are not, so a resumed run first makes the updates its stored policy steps are due
 (Trainer.catch_up), and its train ratio does not depend on where it was stopped.
+
+Training episode k (counted over the run, whatever restarts it had) is seeded by (train.seed, k):
+its initial state, background and random prefill actions (MaskedEnv.seed_episode). With the
+checkpoint's RNG states and evaluation's own generator, a run stopped at an episode boundary (its
+budget reached, say) and resumed makes the same updates, episodes and eval returns, bit for bit
+on one machine, as the uninterrupted run.
+
+Stopping: SIGTERM, or SIGINT (Ctrl-C) unless the process was started with it ignored (`nohup ...
+&`), asks for a stop; the loop stops at its next clean point (between two updates or env steps,
+the running episode dropped), saves a checkpoint there and exits 130. The next start resumes from
+it; the updates the dropped episode's steps already had are not made again (`trained_through`).
 """
 from __future__ import annotations
 
 import argparse
 import logging
 import os
+import signal
 import sys
 import threading
 import time
 from collections import defaultdict
+
+from selfdreamer.common import hugepages  # noqa: F401,I001  (for its effect: before torch, see the module)
 
 import numpy as np
 import torch
@@ -52,6 +67,7 @@ from selfdreamer.cloud.telemetry.schema import eval_row, summary_row
 from selfdreamer.common.config import Config, load_config  # noqa: F401  (load_config: tests read saved configs)
 from selfdreamer.common.runlock import RunLock
 from selfdreamer.edge.actor import Actor, RandomPolicyOnly
+from selfdreamer.edge.background import background_files
 from selfdreamer.edge.env_factory import make_env
 from selfdreamer.edge.episode import EpisodeMeta
 from selfdreamer.edge.process import eval_seed
@@ -94,6 +110,10 @@ def prepare_logdir(logdir: str, cfg: Config, overrides: list[str] = (), command=
     changes that a resume allows (common/config/resume.py); others are refused (ConfigError)."""
     command = command or Command(overrides=tuple(overrides))
     return open_run(logdir, cfg, command, program="selfdreamer-train", new_run=new_run)
+
+
+class Stopped(KeyboardInterrupt):
+    """The run was asked to stop (SIGTERM, Ctrl-C): raised at a clean point, checkpointed by train()."""
 
 
 # ----------------------------------------------------------------------------------- acting
@@ -139,22 +159,30 @@ def _rules(cfg: Config) -> Rules:
     return Rules.of(cfg, RUN_ID)
 
 
-def _actor(env, weights, sink, cfg: Config, seed: int) -> Actor:
+def _actor(env, weights, sink, cfg: Config, seed: int, act_seed: int | None = None) -> Actor:
     meta = EpisodeMeta(RUN_ID, EDGE_ID, env.task, env.period, env.phase)
-    return Actor(env, weights, sink, meta, cfg.edge.chunk_steps, seed=seed)
+    return Actor(env, weights, sink, meta, cfg.edge.chunk_steps, seed=seed, act_seed=act_seed)
 
 
 def evaluate(cfg: Config, weights, episodes: int, seed: int, actor_seed: int = 0,
-             full: bool = False) -> list[float]:
+             full: bool = False, stop: threading.Event | None = None) -> list[float]:
     """Returns of `episodes` eval episodes (the policy's mode; nothing uploaded) on a fresh eval
-    env seeded `seed` (the same seed, the same initial states). `weights.current() -> (policy,
-    version)`; each episode starts with a fresh carry. `full`: every frame kept (P=1)."""
-    stop = threading.Event()
+    env seeded `seed` (the same seed, the same initial states), acting on a torch.Generator seeded
+    `seed` too (not torch's global RNG: the same weights and seed give the same returns, whatever
+    ran before). `weights.current() -> (policy, version)`; each episode starts with a fresh carry.
+    `full`: every frame kept (P=1). Stopped when `stop` is set before the last episode ends."""
+    stop = stop or threading.Event()
     with make_env(cfg.env, seed=seed, eval=True) as env:
         if full:
             env.full_observation()
-        actor = _actor(env, weights, None, cfg, actor_seed)
-        return [actor.run_episode(stop, eval=True).ret for _ in range(episodes)]
+        actor = _actor(env, weights, None, cfg, actor_seed, act_seed=seed)
+        returns = []
+        for _ in range(episodes):
+            result = actor.run_episode(stop, eval=True)
+            if result is None:
+                raise Stopped
+            returns.append(result.ret)
+        return returns
 
 
 def random_eval_returns(cfg: Config, episodes: int | None = None, seed: int | None = None) -> list[float]:
@@ -168,7 +196,7 @@ def random_eval_returns(cfg: Config, episodes: int | None = None, seed: int | No
 class Trainer:
     """The state of one single-process run, explicit; `run()` drives it to train.steps."""
 
-    def __init__(self, cfg: Config, logdir: str, echo: bool = True):
+    def __init__(self, cfg: Config, logdir: str, echo: bool = True, stop: threading.Event | None = None):
         self.cfg, self.logdir, self.echo = cfg, logdir, echo
         t = cfg.train
         if t.threads:
@@ -180,10 +208,10 @@ class Trainer:
         self.sample_s = 0.0                           # seconds building batches
         self.rng = np.random.default_rng(t.seed)      # replay sampling
         torch.manual_seed(t.seed)                      # the acting policy's samples (global RNG)
-        # A restarted run must not replay the same env episodes (nor random actions): seed by
-        # the episodes already stored.
-        train_episodes = self.replay.counters()["episodes"] + self.replay.counters()["dropped_episodes"]
-        env_seed, actor_seed = np.random.SeedSequence([t.seed, train_episodes]).generate_state(2)
+        # Training episode k is seeded by (train.seed, k) (_seed_episode): a restarted run goes on
+        # with the episodes after the stored ones, those the uninterrupted run would have played.
+        self.episode_index = self.replay.counters()["episodes"] + self.replay.counters()["dropped_episodes"]
+        env_seed, actor_seed = np.random.SeedSequence([t.seed]).generate_state(2)
         self.env = make_env(cfg.env, seed=int(env_seed))          # DMC or Gymnasium (edge/env_factory.py)
         if (self.env.max_steps + 1) < t.length:
             raise ValueError(f"train.length {t.length} exceeds an episode's {self.env.max_steps + 1} steps "
@@ -193,7 +221,8 @@ class Trainer:
         self.weights = LearnerWeights(self.learner)
         self.sink = ReplaySink(self.store, self.replay, _rules(cfg))
         self.actor = _actor(self.env, self.weights, self.sink, cfg, int(actor_seed))
-        self._stop = threading.Event()       # never set: an interrupt here is a KeyboardInterrupt
+        self._stop = stop or threading.Event()   # set by SIGTERM / Ctrl-C (main): stop at a clean point
+        self.trained_through = 0             # policy steps whose updates are made (a resume after a stop)
         self.policy_steps = self.replay.counters()["policy_steps_added"]
         self.env_step = self.policy_steps * cfg.env.action_repeat
         self.next_eval = t.prefill           # the first eval right after pretraining
@@ -224,6 +253,7 @@ class Trainer:
         self.next_eval = max(int(meta["next_eval"]), self.cfg.train.prefill)
         self.next_checkpoint = self.learner.updates + self.cfg.train.checkpoint_every
         self.pretrain_done = int(meta.get("pretrain_done", self.cfg.train.pretrain))
+        self.trained_through = int(meta.get("policy_steps_trained") or 0)
         self.last_eval, self.last_eval_step = meta.get("last_eval"), meta.get("last_eval_step")
         self.eval_request = int(meta.get("eval_request", 0))
         self.resumed_from = meta
@@ -239,7 +269,8 @@ class Trainer:
                 "pretrain_done": self.pretrain_done, "last_eval": self.last_eval,
                 "last_eval_step": self.last_eval_step, "eval_request": self.eval_request,
                 "replay": self.replay.counters(),
-                "policy_steps_trained": self.policy_steps}   # with the running episode's: catch_up()
+                # with the running episode's steps: catch_up(), trained_through
+                "policy_steps_trained": max(self.policy_steps, self.trained_through)}
         save_run(self.logdir, {"learner": self.learner.state_dict(), "rng": rng_state(self.rng)}, meta,
                  keep=self.cfg.cloud.keep_checkpoints)
         self.next_checkpoint = self.learner.updates + self.cfg.train.checkpoint_every
@@ -248,11 +279,19 @@ class Trainer:
     # ------------------------------------------------------------------ training
     def train_updates(self, count: int) -> None:
         t = self.cfg.train
-        for _ in range(count):
+        ahead = self.learner.device.type == "cuda"      # sample one ahead: its copy overlaps the update
+        batch = None
+        for i in range(count):
             start = time.perf_counter()
-            batch = self.replay.sample(t.batch, t.length, self.rng)
+            batch = batch if batch is not None else self.replay.sample(t.batch, t.length, self.rng)
+            # not across a checkpoint: the saved RNG state must not include a batch drawn after it
+            more = i + 1 < count and self.learner.updates + 1 < self.next_checkpoint
+            following = self.replay.sample(t.batch, t.length, self.rng) if ahead and more else None
             self.sample_s += time.perf_counter() - start
-            self.meter.update(self.learner, batch)
+            if self.meter.compiling(self.learner):
+                self._say(self.meter.waiting or "compiling the learner")
+            self.meter.update(self.learner, batch, next_batch=following)
+            batch = following
             self.timing["update"] += time.perf_counter() - start
             if self.learner.updates >= self.next_checkpoint:
                 self.save()
@@ -270,7 +309,9 @@ class Trainer:
         if due > 0:
             self._say(f"catching up {due} updates on the {self.policy_steps - int(trained)} policy steps "
                       f"stored after the checkpoint")
-            self.train_updates(due)
+            for start in range(0, due, 16):              # a stop waits for 16 updates at most
+                self._check_stop()
+                self.train_updates(min(16, due - start))
 
     @property
     def pretrained(self) -> bool:
@@ -279,7 +320,9 @@ class Trainer:
     def _after_policy_step(self, step) -> None:
         self.policy_steps += 1
         self.env_step += self.cfg.env.action_repeat
-        if self.pretrained and self.policy_steps % self.cfg.train.train_every == 0:
+        # past trained_through: a stop mid-episode kept the updates of the steps it dropped
+        if self.pretrained and self.policy_steps % self.cfg.train.train_every == 0 \
+                and self.policy_steps > self.trained_through:
             self.train_updates(self.cfg.train.train_steps)
         if not step.is_last:                 # at the last step _collect logs, with the return
             self.log_train()
@@ -293,11 +336,24 @@ class Trainer:
         """Time spent inside an episode on something other than acting (training, eval, saving)."""
         return self.timing["update"] + self.timing["checkpoint"] + self.timing["eval"]
 
+    def _check_stop(self) -> None:
+        if self._stop.is_set():
+            raise Stopped
+
+    def _seed_episode(self) -> None:
+        """Training episode k's initial state, background and random actions from (train.seed, k)."""
+        env_seed, actor_seed = np.random.SeedSequence([self.cfg.train.seed, self.episode_index]).generate_state(2)
+        self.env.seed_episode(int(env_seed))
+        self.actor.rng = np.random.default_rng(int(actor_seed))
+        self.episode_index += 1
+
     def _collect(self):
         """One training episode by the Actor, trained on inside (_after_policy_step), into the replay."""
         start, before, ingest_before = time.perf_counter(), self._inner_s(), self.sink.seconds
+        self._seed_episode()
         result = self.actor.run_episode(self._stop, on_step=self._after_policy_step)
-        assert result is not None, "the single-process loop is never stopped mid-episode"
+        if result is None:                   # a stop: the running episode is dropped
+            raise Stopped
         ingest = self.sink.seconds - ingest_before
         self.timing["ingest"] += ingest
         self.timing["env"] += time.perf_counter() - start - (self._inner_s() - before) - ingest
@@ -309,11 +365,12 @@ class Trainer:
     def evaluate(self) -> list[float]:
         start = time.perf_counter()
         seed = eval_seed(self.cfg, EDGE_ID, self.env_step)                  # fresh episodes per eval
-        returns = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps, seed)
+        returns = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps, seed,
+                           stop=self._stop)
         full = []
         if self.cfg.train.eval_full:                   # the same episodes, every frame kept
             full = evaluate(self.cfg, LearnerWeights(self.learner, acting=True), self.cfg.train.eval_eps,
-                            seed, full=True)
+                            seed, full=True, stop=self._stop)
         self.timing["eval"] += time.perf_counter() - start
         self.last_eval, self.last_eval_step = float(np.mean(returns)), self.env_step
         every = self.cfg.train.eval_every
@@ -336,6 +393,7 @@ class Trainer:
         if self.env_step < t.prefill:
             self.prefill()
         while not self.pretrained:
+            self._check_stop()
             self.pretrain_done += 1          # counted first, so a checkpoint inside includes it
             self.train_updates(1)
         self.catch_up()
@@ -393,24 +451,50 @@ def _fmt(value) -> str:
 
 
 def train(cfg: Config, logdir: str, echo: bool = True, overrides: list[str] = (), command=None,
-          new_run: bool = False) -> dict:
+          new_run: bool = False, stop: threading.Event | None = None) -> dict:
     """Run (or resume) a single-process training run in `logdir`; returns its summary. ConfigError
     before anything is written when a resume would change what the run learns, or when another
-    program holds the folder (RunInUse)."""
+    program holds the folder (RunInUse). `stop` set: the run stops at its next clean point, saves a
+    checkpoint there and raises Stopped (a KeyboardInterrupt)."""
     with RunLock(logdir, "selfdreamer-train") as lock:
         cfg, resumed = prepare_logdir(logdir, cfg, overrides, command=command, new_run=new_run)
         if new_run:
             lock.renew()                             # the old folder (and its lock) moved aside
-        trainer = Trainer(cfg, logdir, echo=echo)
+        trainer = Trainer(cfg, logdir, echo=echo, stop=stop)
         try:
             summary = trainer.run()
+        except Stopped:
+            trainer.save()                           # a clean point: between updates, outside an episode
+            trainer._say(f"stopped: checkpoint at env_step {trainer.env_step} (the running episode dropped), "
+                         f"updates {trainer.learner.updates}")
+            raise
         finally:
             trainer.close()
     summary["resumed"] = resumed
     return summary
 
 
+def stop_on_signals(stop: threading.Event) -> dict:
+    """SIGTERM, and SIGINT unless this process was started with it ignored (a background job of a
+    shell, `nohup ... &`), set `stop`: the run checkpoints at its next clean point and exits 130.
+    Returns the handlers it replaced, {signal: handler}."""
+    if threading.current_thread() is not threading.main_thread():     # signal.signal: main thread only
+        return {}
+    sigs = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else [])
+    return {sig: signal.signal(sig, lambda *_: stop.set()) for sig in sigs}
+
+
 def main(argv: list[str] | None = None) -> int:
+    stop = threading.Event()
+    previous = stop_on_signals(stop)
+    try:
+        return _main(argv, stop)
+    finally:
+        for sig, handler in previous.items():     # an in-process caller (a test) gets its own back
+            signal.signal(sig, handler)
+
+
+def _main(argv: list[str] | None, stop: threading.Event) -> int:
     args = build_parser().parse_args(argv)
     cli.setup_logging(args.log_level)
     values = {k: v for k, v in flag_values(args).items() if v is not None}
@@ -419,13 +503,20 @@ def main(argv: list[str] | None = None) -> int:
         check_device(cfg.train.device)
         if task_kind(cfg.env.task) != "dmc":     # gym/factory tasks: refuse a bad env before the logdir
             make_env(cfg.env, seed=cfg.train.seed).close()
+        if cfg.env.natural_background:           # the training and the held-out eval videos exist
+            for eval in (False, True):
+                background_files(cfg.env, eval)
     except (ConfigError, ValueError, OSError) as exc:
         return cli.fail("selfdreamer-train", exc)
     command = Command(args.preset, args.config or None, values, tuple(args.set))
     try:
-        summary = train(cfg, args.logdir, echo=not args.quiet, command=command, new_run=args.new_run)
+        summary = train(cfg, args.logdir, echo=not args.quiet, command=command, new_run=args.new_run, stop=stop)
     except ConfigError as exc:                   # a resume that would change what the run learns
         return cli.fail("selfdreamer-train", exc)
+    except Stopped:
+        print("[selfdreamer-train] stopped; the next start with this logdir resumes from the checkpoint "
+              "it saved", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         print("[selfdreamer-train] interrupted; the next start with this logdir resumes from the "
               "last checkpoint", file=sys.stderr)

@@ -20,6 +20,11 @@ chose its action, and a chunk reports the oldest of them.
 
 With `step_hz` the loop keeps a real device's control rate (simulation is faster than real time).
 
+With `act_seed` (evaluation) the policy's latent samples and actions come from a torch.Generator of
+the actor's own, seeded act_seed, not from torch's global RNG: an evaluation then gives the same
+returns for the same weights and seeds whatever ran before it, and takes nothing from the global
+stream that training draws from (so a resumed run evaluates as the uninterrupted run did).
+
 Back-pressure: before an episode starts, the outbox must have room for one more episode of the
 size of the last one; if not, the loop stops stepping (and the outbox says so) until the uplink
 frees space. Nothing is ever dropped to make room.
@@ -43,6 +48,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import torch
 
 from selfdreamer.common.policy import policy_step
 from selfdreamer.common.seams import ChunkSink, WeightsSource
@@ -77,8 +83,11 @@ class RandomPolicyOnly:
 
 class Actor:
     def __init__(self, env, weights: WeightsSource, outbox: ChunkSink | None, meta: EpisodeMeta, chunk_steps: int,
-                 seed: int = 0, step_hz: float = 0.0, disk_retry_s: tuple[float, float] = (0.2, 10.0)):
+                 seed: int = 0, step_hz: float = 0.0, disk_retry_s: tuple[float, float] = (0.2, 10.0),
+                 act_seed: int | None = None):
         self.env, self.weights, self.outbox = env, weights, outbox
+        self.act_seed = act_seed
+        self._torch_rng: torch.Generator | None = None    # act_seed's, made on the policy's device
         self.step_period = 1.0 / step_hz if step_hz > 0 else 0.0
         self.meta, self.chunk_steps = meta, chunk_steps
         self.rng = np.random.default_rng(seed)
@@ -97,9 +106,19 @@ class Actor:
             return carry, self.rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
         t0 = time.perf_counter()
         obs = np.array(step.obs[None])              # the env's frame is read-only; torch wants writable
-        carry, action = policy_step(policy, carry, obs, np.array([first]), sample=sample, kept=np.array([step.kept]))
+        carry, action = policy_step(policy, carry, obs, np.array([first]), sample=sample, kept=np.array([step.kept]),
+                                    generator=self._generator(policy.device))
         self.act_s += time.perf_counter() - t0
         return carry, np.clip(action[0], -1.0, 1.0)
+
+    def _generator(self, device: torch.device) -> torch.Generator | None:
+        """act_seed's generator on `device` (None without act_seed: torch's global RNG)."""
+        if self.act_seed is None:
+            return None
+        if self._torch_rng is None or self._torch_rng.device != torch.device(device):
+            self._torch_rng = torch.Generator(device=device)
+            self._torch_rng.manual_seed(int(self.act_seed))
+        return self._torch_rng
 
     def run_episode(self, stop: threading.Event, eval: bool = False,
                     on_step: Callable[[Step], None] | None = None) -> EpisodeResult | None:
@@ -122,7 +141,7 @@ class Actor:
             if not self.outbox.wait_for_room(self._last_size, stop):
                 return None
         meta = EpisodeMeta(self.meta.run_id, self.meta.edge_id, self.env.task, self.env.period,
-                           self.env.phase, eval=eval).with_id()
+                           self.env.phase, eval=eval, mask=self.env.mask).with_id()
         rec = EpisodeRecorder(meta, self.env.action_dim, self.env.image_shape)
         step = self.env.reset()
         rec.add(step, -1)

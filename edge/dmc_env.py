@@ -6,8 +6,10 @@
         step = env.step(policy(step.obs))  # actions in [-1, 1]^action_dim
 
 Only kept steps (protocol/masking.py) are rendered, by dmc_render.py's camera, over the natural
-background of background.py when env.natural_background is on. Rewards always come from the true
-environment, whatever is masked.
+background of background.py when env.natural_background is on. With env.mask adaptive and the
+"low" judge (frame_judge.py) a second, 16 x 16 camera (shadows and reflections off, the background
+composited at that size) renders every step for the judge; `renders` and `judge_renders` count
+both. Rewards always come from the true environment, whatever is masked.
 """
 from __future__ import annotations
 
@@ -16,15 +18,17 @@ import math
 import numpy as np
 
 from selfdreamer.common.config import EnvConfig
-from selfdreamer.protocol.masking import check_masking
+from selfdreamer.protocol.masking import JUDGE_SIZE, area_mean, check_masking
 
-from .background import composite, make_background
+from .background import background_for, background_rng, composite
 from .dmc_render import FrameRenderer
 from .dmc_tasks import default_camera, load_task, resolve_task
 from .frame_masking import FrameMasking
 
 
 class MaskedEnv(FrameMasking):
+    LOW_JUDGE = True
+
     def __init__(self, cfg: EnvConfig, seed: int, eval: bool = False):
         check_masking(cfg.mask_period, cfg.mask_phase)
         for name in ("action_repeat", "time_limit", "image_size"):
@@ -48,19 +52,30 @@ class MaskedEnv(FrameMasking):
         assert np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high)), (self._low, self._high)
         self.action_dim = int(spec.shape[0])
 
-        self._background = None
-        if cfg.natural_background:
-            folder = (cfg.eval_background_dir or cfg.background_dir) if eval else cfg.background_dir
-            self._background = make_background(folder, cfg.image_size, seed, eval,
-                                               cfg.background_max_videos, cfg.background_max_frames)
+        self._background = background_for(cfg, seed, eval)     # eval: held-out videos or seeds
         self._index = -1          # -1: reset() not called yet
         self._done = True
         self._last_frame: np.ndarray | None = None
         self.env_steps = 0        # simulator steps since construction
+        self._bg_cache: tuple[int, np.ndarray] | None = None
+        self._judge_renderer = None
+        try:
+            self._setup_masking(cfg)
+            if self.judge is not None and self.judge.mode == "low":
+                self._judge_renderer = FrameRenderer(self._env.physics, JUDGE_SIZE, camera, "fast")
+        except BaseException:
+            self.close()
+            raise
 
     @property
     def renders(self) -> int:
+        """Full-size frames rendered so far."""
         return self._renderer.calls
+
+    @property
+    def judge_renders(self) -> int:
+        """16 x 16 judge frames rendered so far (env.mask adaptive, judge "low")."""
+        return self._judge_renderer.calls if self._judge_renderer is not None else 0
 
     @property
     def background(self):
@@ -70,8 +85,17 @@ class MaskedEnv(FrameMasking):
     def physics(self):
         return self._env.physics
 
+    def seed_episode(self, seed: int) -> None:
+        """Reseed what the next reset draws (the task's initial state, the background), so that the
+        episode is a function of `seed` alone: selfdreamer-train seeds each training episode by its
+        index, and a resumed run plays the episodes the uninterrupted one would have."""
+        self._env.task.random.seed(int(seed) % (1 << 32))
+        if self._background is not None:
+            self._background.reseed(background_rng(seed, self.eval))
+
     def reset(self) -> Step:
         self._env.reset()
+        self._bg_cache = None                  # a new episode (and video): nothing of the last one
         if self._background is not None:
             self._background.reset()
         self._index, self._done = 0, False
@@ -95,12 +119,26 @@ class MaskedEnv(FrameMasking):
         return self._record(action, reward, discount, is_last=ended or self._index >= self.max_steps)
 
     def close(self) -> None:
+        if getattr(self, "_judge_renderer", None) is not None:
+            self._judge_renderer.close()
         self._renderer.close()
         self._env.close()
+
+    def _background_frame(self, i: int) -> np.ndarray:
+        if self._bg_cache is None or self._bg_cache[0] != i:     # the judge and the frame share it
+            self._bg_cache = (i, self._background.frame(i))
+        return self._bg_cache[1]
 
     def _frame(self, i: int) -> np.ndarray:
         frame = self._renderer.render()
         if self._background is not None:
             # the background's clock is the step index, so it advances on masked steps too
-            frame = composite(frame, self._background.frame(i))
+            frame = composite(frame, self._background_frame(i))
+        return frame
+
+    def _judge_frame(self, i: int) -> np.ndarray:
+        frame = self._judge_renderer.render()
+        if self._background is not None:
+            small = np.rint(area_mean(self._background_frame(i), frame.shape[0])).astype(np.uint8)
+            frame = composite(frame, small)
         return frame

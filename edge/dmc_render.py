@@ -3,7 +3,9 @@
 `faithful` renders exactly what `physics.render(H, W, camera_id=cam)` renders (tests check pixel
 equality), but keeps one dm-control Camera instead of building a scene per call. `fast` turns off
 shadows and reflections: the 2048 shadow map dominates a 64x64 frame's cost on a software renderer
-(benchmarks/render_fast.py measures the speed and the pixel difference per task).
+(benchmarks/render_fast.py measures the speed and the pixel difference per task). The adaptive
+masking rule's "low" judge (frame_judge.py) is one more FrameRenderer per env, 16 x 16 in `fast`
+mode (benchmarks/mask_cost.py measures what it costs).
 """
 from __future__ import annotations
 

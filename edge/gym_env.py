@@ -81,16 +81,25 @@ class GymEnv(FrameMasking):
         self._done = True
         self._last_frame: np.ndarray | None = None
         self.episodes = 0                     # resets so far (episode k gets episode_seed(seed, k))
+        self._next_seed: int | None = None    # seed_episode's, for the next reset only
         self.env_steps = 0
         self.renders = 0
+        self._setup_masking(cfg)              # env.mask adaptive: the "full" judge (frame_judge.py)
 
     @property
     def unwrapped(self):
         """The Gymnasium env."""
         return self._env
 
+    def seed_episode(self, seed: int) -> None:
+        """The next reset's seed, instead of episode_seed(seed, k): selfdreamer-train seeds each
+        training episode by its index, so a resumed run plays the uninterrupted run's episodes."""
+        self._next_seed = int(seed)
+
     def reset(self) -> Step:
-        self._env.reset(seed=episode_seed(self.seed, self.episodes))
+        seed, self._next_seed = (episode_seed(self.seed, self.episodes) if self._next_seed is None
+                                 else self._next_seed), None
+        self._env.reset(seed=seed)
         self.episodes += 1
         self._index, self._done = 0, False
         return self._record(np.zeros(self.action_dim, np.float32), 0.0, 1.0, is_last=False)

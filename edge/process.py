@@ -183,7 +183,8 @@ class EdgeProcess:
                 env.full_observation()
             meta = EpisodeMeta(self.run_id, self.edge_id, env.task, env.period, env.phase)
             actor = Actor(env, self.weights, None, meta, self.cfg.edge.chunk_steps, seed=req.request_id,
-                          step_hz=self.cfg.edge.step_hz)
+                          step_hz=self.cfg.edge.step_hz,           # acting draws from the eval seed's generator
+                          act_seed=eval_seed(self.cfg, self.edge_id, req.request_id))
             for _ in range(req.episodes):
                 if self._out_of_time():
                     return None

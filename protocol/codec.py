@@ -12,6 +12,11 @@ checksum is verified before decompression, the zstd frame may not expand past th
 length, msgpack is unpacked with limits (and no repeated map key), and the message is re-validated
 field by field. Decoded arrays are read-only views into the decompressed body (no copy). decode()
 reads a signed message but never verifies its signature: that is signing.Verifier's job.
+
+Versions: decode() reads format versions 1 and 2 (messages.FORMAT_VERSIONS; they differ only in
+EpisodeChunk.mask, which version 2 added); encode() writes the lowest version that can carry the
+message (messages.wire_version): 2 for an adaptive EpisodeChunk, 1 for everything else, so a
+message version 1 could express has the same bytes as before version 2 existed.
 """
 import math
 import struct
@@ -24,11 +29,12 @@ import zstandard
 
 from . import messages
 from .errors import ProtocolError, short
-from .messages import MAX_BODY_BYTES, SPECS, KINDS, TYPES, Array, ArrayMap
+from .messages import FORMAT_VERSIONS, MAX_BODY_BYTES, KINDS, TYPES, Array, ArrayMap, wire_spec, wire_version
 
 MAGIC = b"SDRM"
-VERSION = 1
-FLAG_ZSTD = 0x01              # bit 0: the payload is one zstd frame (always set in version 1)
+VERSION = FORMAT_VERSIONS[-1]  # the newest format version (2); encode() writes the lowest that fits
+VERSIONS = FORMAT_VERSIONS     # what decode() reads: 1 and 2
+FLAG_ZSTD = 0x01              # bit 0: the payload is one zstd frame (always set)
 FLAG_SIGNED = 0x02            # bit 1: an Ed25519 signature follows the payload (signing.py)
 SIGNATURE_SIZE = 64           # Ed25519 (RFC 8032); not counted in payload_len, not in the crc
 SIGNED_FLAGS = FLAG_ZSTD | FLAG_SIGNED   # 0x03, allowed for SIGNED_TYPES only
@@ -73,7 +79,8 @@ def encode(msg, level: int = DEFAULT_LEVEL) -> bytes:
     if isinstance(level, bool) or not isinstance(level, int) or level not in LEVELS:
         raise ProtocolError("level", f"{short(level)} not in 1..19")
     values = messages.validate(msg)
-    header, arrays = _header(type(msg), values)
+    version = wire_version(type(msg), values)
+    header, arrays = _header(type(msg), values, version)
     header_bytes = msgpack.packb(header, use_bin_type=True)
     if len(header_bytes) > MAX_HEADER_BYTES:
         raise ProtocolError("header_len", f"{len(header_bytes)} bytes exceeds MAX_HEADER_BYTES "
@@ -87,7 +94,7 @@ def encode(msg, level: int = DEFAULT_LEVEL) -> bytes:
     # one zstd frame over the whole body: the frames of a chunk are compressed together
     zobj = _compressor(level).compressobj(size=body_len)
     payload = b"".join([zobj.compress(p) for p in pieces if len(p)] + [zobj.flush()])
-    return pack_envelope(KINDS[type(msg)], FLAG_ZSTD, body_len, len(header_bytes), payload)
+    return pack_envelope(KINDS[type(msg)], FLAG_ZSTD, body_len, len(header_bytes), payload, version)
 
 
 def wire_size(msg, level: int = DEFAULT_LEVEL) -> int:
@@ -96,8 +103,11 @@ def wire_size(msg, level: int = DEFAULT_LEVEL) -> int:
     return len(encode(msg, level))
 
 
-def _header(cls, values):
-    """The msgpack header map and the arrays (flat uint8 views, in the order of their offsets)."""
+def _header(cls, values, version: int | None = None):
+    """The msgpack header map of format `version` (default: the lowest that carries `values`) and
+    the arrays (flat uint8 views, in the order of their offsets)."""
+    if version is None:
+        version = wire_version(cls, values)
     header, arrays, offset = {}, [], 0
 
     def describe(array):
@@ -109,7 +119,7 @@ def _header(cls, values):
         offset += _align(flat.nbytes)
         return desc
 
-    for name, kind in SPECS[cls]:
+    for name, kind in wire_spec(cls, version):
         value = values[name]
         if isinstance(kind, Array):
             header[name] = describe(value)
@@ -120,10 +130,11 @@ def _header(cls, values):
     return header, arrays
 
 
-def pack_envelope(kind: int, flags: int, body_len: int, header_len: int, payload: bytes) -> bytes:
-    """Envelope + payload with the crc computed. Public so tests can build hostile inputs that
-    pass the checksum and reach the deeper checks."""
-    head = ENVELOPE.pack(MAGIC, VERSION, kind, flags, len(payload), body_len, header_len, 0)
+def pack_envelope(kind: int, flags: int, body_len: int, header_len: int, payload: bytes,
+                  version: int = 1) -> bytes:
+    """Envelope + payload with the crc computed (format `version`, default 1). Public so tests can
+    build hostile inputs that pass the checksum and reach the deeper checks."""
+    head = ENVELOPE.pack(MAGIC, version, kind, flags, len(payload), body_len, header_len, 0)
     crc = zlib.crc32(payload, zlib.crc32(head[:CRC_OFFSET]))
     return head[:CRC_OFFSET] + struct.pack("<I", crc) + payload
 
@@ -136,10 +147,10 @@ def decode(data, expect=None):
     read like an unsigned one; its signature is NOT verified here (signing.Verifier does that)."""
     if expect is not None and not (isinstance(expect, type) and expect in KINDS):
         raise ProtocolError("expect", f"{short(expect)} is not a protocol message type")
-    cls, body_len, header_len, payload = _open_envelope(byte_view(data), expect)
+    cls, version, body_len, header_len, payload = _open_envelope(byte_view(data), expect)
     body = _decompress(payload, body_len)
     header = _unpack_header(body[:header_len])
-    raw = _fields(cls, header, body, header_len)
+    raw = _fields(cls, header, body, header_len, version)
     return cls(**messages.validate(cls(**raw)))
 
 
@@ -159,8 +170,9 @@ def _open_envelope(data: memoryview, expect):
     magic, version, kind, flags, payload_len, body_len, header_len, crc = ENVELOPE.unpack_from(data)
     if magic != MAGIC:
         raise ProtocolError("magic", f"{magic!r}, expected {MAGIC!r}")
-    if version != VERSION:
-        raise ProtocolError("version", f"{version}: this decoder reads format version {VERSION} only")
+    if version not in VERSIONS:
+        raise ProtocolError("version", f"{version}: this decoder reads format versions "
+                                       f"{' and '.join(map(str, VERSIONS))} only")
     if payload_len > MAX_PAYLOAD_BYTES:
         raise ProtocolError("payload_len", f"{payload_len} exceeds MAX_PAYLOAD_BYTES {MAX_PAYLOAD_BYTES}")
     # bit 1 only sizes the trailer here; whether this kind may be signed is checked with the flags
@@ -184,7 +196,7 @@ def _open_envelope(data: memoryview, expect):
     if not 1 <= header_len <= min(body_len, MAX_HEADER_BYTES):
         raise ProtocolError("header_len", f"{header_len} not in 1..min(body_len {body_len}, "
                                           f"MAX_HEADER_BYTES {MAX_HEADER_BYTES})")
-    return cls, body_len, header_len, payload
+    return cls, version, body_len, header_len, payload
 
 
 def _length_problem(payload_len: int, size: int, flags: int) -> str:
@@ -205,7 +217,7 @@ def _flags_problem(flags: int, cls) -> str:
     if flags == SIGNED_FLAGS:
         return (f"0x{flags:02x} (signed) is allowed only for {signed} ({KINDS[SIGNED_TYPE]}), "
                 f"not {cls.__name__} ({KINDS[cls]}) (and for {signed_kinds_note()}, its delta)")
-    return (f"0x{flags:02x}, version {VERSION} allows 0x{FLAG_ZSTD:02x} "
+    return (f"0x{flags:02x}, the format allows 0x{FLAG_ZSTD:02x} "
             f"(and 0x{SIGNED_FLAGS:02x}, signed, for {signed} and {signed_kinds_note()})")
 
 
@@ -264,18 +276,22 @@ def _unpack_header(raw: bytes) -> dict:
     return header
 
 
-def _fields(cls, header: dict, body: bytes, header_len: int) -> dict:
-    """Header values, with array descriptors replaced by read-only arrays over ``body``."""
-    names = [name for name, _ in SPECS[cls]]
+def _fields(cls, header: dict, body: bytes, header_len: int, version: int) -> dict:
+    """Header values (the fields of format `version`), with array descriptors replaced by
+    read-only arrays over ``body``. A field that version lacks keeps its dataclass default."""
+    spec = wire_spec(cls, version)
+    names = [name for name, _ in spec]
     missing = [n for n in names if n not in header]
     if missing:
         raise ProtocolError(f"{cls.__name__}.{missing[0]}", "missing from the header")
     extra = [k for k in header if k not in names]
     if extra:
-        raise ProtocolError(f"{cls.__name__}.{field_name(extra[0])}", f"unexpected field {short(extra[0])}: "
-                                                                       f"{cls.__name__} has no such field")
+        later = messages.ADDED_IN.get((cls, extra[0]))
+        why = (f"{cls.__name__} has it from format version {later} on (this message is version {version})"
+               if later else f"{cls.__name__} has no such field")
+        raise ProtocolError(f"{cls.__name__}.{field_name(extra[0])}", f"unexpected field {short(extra[0])}: {why}")
     raw, slots = {}, []   # slot: (offset, length, dtype, shape, where, target dict, key in it)
-    for name, kind in SPECS[cls]:
+    for name, kind in spec:
         where, value = f"{cls.__name__}.{name}", header[name]
         if isinstance(kind, Array):
             slots.append((*_descriptor(where, value, (kind.dtype,)), where, raw, name))

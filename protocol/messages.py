@@ -3,8 +3,12 @@
 Each message is a frozen dataclass. SPECS lists, per message type, its fields in wire order with a
 small type object that checks one value and returns it in canonical form (plain int/float/str,
 arrays of the exact dtype). Cross-field rules (the masking invariants of an EpisodeChunk, by the
-rule of masking.py; the tensor dtype of PolicyWeights) live in one `_check_<type>` function each.
+rules of masking.py; the tensor dtype of PolicyWeights) live in one `_check_<type>` function each.
 The codec never interprets field values itself: it packs what the spec says and calls `validate`.
+
+Format versions (protocol/README.md section 1): ADDED_IN names the fields a later version added
+(EpisodeChunk.mask in version 2); `wire_spec(cls, version)` is a kind's fields in that version, and
+`wire_version(cls, values)` the lowest version that can carry a message, the one the encoder writes.
 
 The caps below are part of the wire contract (protocol/README.md lists them): a decoder refuses
 anything larger before allocating for it.
@@ -17,7 +21,7 @@ import numpy as np
 
 from .errors import ProtocolError, short
 from .keys import check_id
-from .masking import is_kept, kept_steps
+from .masking import MASKS, adaptive_problem, is_kept, kept_steps
 
 MAX_INT = 2**63 - 1          # every integer field fits a signed 64-bit integer
 MAX_BODY_BYTES = 64 << 20    # decompressed body (codec.py); also bounds any array's declared size
@@ -44,6 +48,7 @@ NIBBLES = np.dtype(np.uint8)  # quantized, two 4-bit steps per byte: q = nibble 
 QUANT_DTYPES = (NIBBLES, np.dtype(np.int8), np.dtype(np.int16))                      # steps of "<name>:step"
 CHECKSUM_LEN = 64            # PolicyDelta.checksum: lowercase hex sha256 (protocol/delta.py tensor_digest)
 ACK_STATUSES = ("stored", "duplicate", "rejected")
+FORMAT_VERSIONS = (1, 2)     # the envelope versions this package reads; it writes the lowest that fits
 
 
 # ---------------------------------------------------------------- messages
@@ -82,8 +87,8 @@ class EpisodeChunk(Message):
     chunk_count: int
     policy_version: int          # -1: random policy
     task: str
-    period: int
-    phase: int
+    period: int                  # mask "period": P; mask "adaptive": the max gap between kept steps
+    phase: int                   # 0 with mask "adaptive"
     first_step: int              # episode step index of this chunk's first step
     episode_steps: int           # steps in the whole episode (N + 1)
     eval: bool
@@ -92,6 +97,7 @@ class EpisodeChunk(Message):
     discounts: np.ndarray        # float32 (T,), in [0, 1]
     kept_index: np.ndarray       # int32 (K,) absolute step indices of the kept frames
     frames: np.ndarray           # uint8 (K, H, W, 3)
+    mask: str = "period"         # the rule that made kept_index (masking.py MASKS); format version 2 on
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -411,6 +417,7 @@ SPECS = {
         ("discounts", Array(np.float32, ("T",), finite=True, lo=0.0, hi=1.0)),
         ("kept_index", Array(np.int32, ("K",))),
         ("frames", Array(np.uint8, ("K", "H", "W", 3))),
+        ("mask", Choice(MASKS)),
     ),
     PolicyWeights: (
         _RUN, ("version", Int(0, MAX_INT)), ("fingerprint", Text(MAX_NAME_LEN, 1, printable=True)),
@@ -445,6 +452,21 @@ SPECS = {
 KINDS = {EpisodeChunk: 1, PolicyWeights: 2, Ack: 3, EdgeStats: 4, CloudStats: 5, EvalRequest: 6,
          EvalResult: 7, PolicyDelta: 8, WeightsQuery: 9}
 TYPES = {code: cls for cls, code in KINDS.items()}
+# Fields a later format version added: (type, field) -> the first version whose header has it. A
+# message of an older version lacks the field, and decodes with the dataclass default.
+ADDED_IN = {(EpisodeChunk, "mask"): 2}
+
+
+def wire_spec(cls, version: int) -> tuple:
+    """The (name, type) fields of `cls` that a header of format `version` holds, in wire order."""
+    return tuple((name, kind) for name, kind in SPECS[cls] if ADDED_IN.get((cls, name), 1) <= version)
+
+
+def wire_version(cls, values: dict) -> int:
+    """The lowest format version that can carry a `cls` message of these field `values`: 2 for an
+    EpisodeChunk of mask "adaptive", else 1 (so every message version 1 could express still has
+    the bytes it had before version 2)."""
+    return 2 if cls is EpisodeChunk and values.get("mask", "period") != "period" else 1
 
 
 def _check_chunk(m: EpisodeChunk, dims):
@@ -457,6 +479,14 @@ def _check_chunk(m: EpisodeChunk, dims):
     if m.first_step + steps > m.episode_steps:
         raise ProtocolError(f"{name}.first_step", f"first_step {m.first_step} + T {steps} > "
                                                   f"episode_steps {m.episode_steps}")
+    if m.mask == "adaptive":
+        if m.phase != 0:
+            raise ProtocolError(f"{name}.phase", f"{m.phase} with mask 'adaptive' (its phase is 0)")
+        problem = adaptive_problem(m.kept_index, m.first_step, steps, m.period)
+        if problem:
+            raise ProtocolError(f"{name}.kept_index", f"{problem} (mask adaptive, first_step {m.first_step}, "
+                                                      f"T {steps}, max gap {m.period})")
+        return
     if not is_kept(m.first_step, m.period, m.phase):
         raise ProtocolError(f"{name}.first_step", f"step {m.first_step} is not kept (period "
                                                   f"{m.period}, phase {m.phase}): chunks start on a kept step")

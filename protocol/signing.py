@@ -138,7 +138,7 @@ class Signer:
         the crc recomputed and the signature appended. ProtocolError if it is anything else."""
         view = codec.byte_view(data)
         codec.decode(view)   # a signature vouches for the message: never sign bytes an edge would refuse
-        _, _, kind, flags, _, body_len, header_len, _ = ENVELOPE.unpack_from(view)
+        _, version, kind, flags, _, body_len, header_len, _ = ENVELOPE.unpack_from(view)
         if flags & FLAG_SIGNED:
             raise ProtocolError("flags", f"0x{flags:02x}: the message is signed already")
         if TYPES[kind] not in SIGNED_TYPES:
@@ -146,7 +146,7 @@ class Signer:
                                          f"not {TYPES[kind].__name__} ({kind}) (and "
                                          f"{codec.signed_kinds_note()}, its delta)")
         payload = view[ENVELOPE_SIZE:]
-        signed = codec.pack_envelope(kind, flags | FLAG_SIGNED, body_len, header_len, payload)
+        signed = codec.pack_envelope(kind, flags | FLAG_SIGNED, body_len, header_len, payload, version)
         return signed + self._key.sign(signed)
 
 

@@ -1,8 +1,9 @@
 """A rogue process holding a legitimate edge's identity (tests/test_secure.py runs it).
 
-    python tests/rogue_peer.py ENDPOINT IDENTITY_DIR RUN VICTIM SECONDS OUT.json
+    python tests/rogue_peer.py ENDPOINT IDENTITY_DIR RUN VICTIM SECONDS OUT.json [STOP_FILE]
 
-Through a raw zenoh session with the stolen certificate it tries, for SECONDS, everything an edge's
+Through a raw zenoh session with the stolen certificate it tries, for SECONDS (or until STOP_FILE
+exists, once it has tried every attack at least MIN_ROUNDS times), everything an edge's
 identity must not allow: forged weights (the real latest message re-encoded with a far higher
 version, unsigned and signed with a key of its own) broadcast on the weights key and served from
 its own `weights/latest` queryable; chunks uploaded on VICTIM's ingest key and, carrying VICTIM's
@@ -10,6 +11,7 @@ edge id, on its own; forged cloud statistics; VICTIM's liveliness token. It writ
 """
 import dataclasses
 import json
+import os
 import sys
 import time
 
@@ -24,6 +26,7 @@ from selfdreamer.protocol.signing import Signer, generate_signing_key
 from selfdreamer.protocol.transport import zenoh_config
 
 FORGED_VERSION = 1_000_000
+MIN_ROUNDS = 10              # forged puts and stats at least this often, every chunk tried, before STOP_FILE counts
 
 
 def replies(session, key, payload=None):
@@ -38,6 +41,7 @@ def replies(session, key, payload=None):
 
 def main() -> int:
     endpoint, folder, run, victim, seconds, out_path = sys.argv[1:7]
+    stop_file = sys.argv[7] if len(sys.argv) > 7 else None
     me = load_identity(folder)
     spec = SessionSpec(mode="peer", connect=(endpoint,), **identity_kwargs(me))
     seen = {"identity": me.name, "latest_real_version": None, "forged_put": 0, "latest_queries_served": 0,
@@ -59,6 +63,9 @@ def main() -> int:
         end = time.monotonic() + float(seconds)
         i = 0
         while time.monotonic() < end:
+            done = seen["forged_put"] >= 2 * MIN_ROUNDS and i >= max(len(chunks), MIN_ROUNDS)
+            if done and stop_file and os.path.exists(stop_file):
+                break
             if not forged:
                 for status, data in replies(session, keys.weights_latest(run)):
                     try:

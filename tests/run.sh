@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up .venv (and headless Chromium for the dashboard's browser test) and runs the whole
-# test suite. Extra arguments go to pytest.
+# test suite, its files spread over parallel workers (pytest-xdist, one per CPU; SD_TEST_WORKERS=N
+# sets how many, 0 runs them all in this process). Extra arguments go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash deploy/setup.sh --test
@@ -10,4 +11,4 @@ if ! command -v chromium >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt
     || echo "tests/run.sh: could not install chromium; the browser tests will be skipped" >&2
 fi
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-exec .venv/bin/python -m pytest "$@"
+exec .venv/bin/python -m pytest -n "${SD_TEST_WORKERS:-auto}" --dist loadfile "$@"

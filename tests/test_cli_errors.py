@@ -72,6 +72,7 @@ def _cuda() -> bool:
     return torch.cuda.is_available()
 
 
+@pytest.mark.slow
 def test_every_program_refuses_bad_input_in_one_line(tmp_path):
     env = dict(os.environ, MUJOCO_GL="egl")
 

@@ -2,7 +2,8 @@
 what the eager one does.
 
 The numerics check: the same seed and batches, float32, the debug preset, SelfDreamer (every loss
-term of the default algorithm): after 10 updates, every loss of every update within 1e-4 relative
+term of the default algorithm), sequences of 4 steps and a 2-step imagination horizon (compilation
+time grows with the unrolled loops' lengths; the math does not change): after 10 updates, every loss of every update within 1e-4 relative
 of eager's, and every parameter tensor within 1e-4 of eager's relative to its largest entry.
 `step` must compile each of its two gradient computations into one graph, no graph break. On a
 2-core CPU compilation takes a few minutes (inductor's cache under /tmp makes reruns faster).
@@ -18,10 +19,11 @@ from test_learner import A, _batch, _cfg, _params
 
 UPDATES = 10
 RTOL = 1e-4
+SHORT = ("train.length=4", "agent.behavior.horizon=2")
 
 
 def _run(*extra, device="cpu"):
-    cfg = _cfg("selfdreamer", *extra)
+    cfg = _cfg("selfdreamer", *SHORT, *extra)
     learner = Learner.of(cfg, A, device, seed=0)
     metrics = [learner.update(_batch(cfg, i)) for i in range(UPDATES)]
     return metrics, {n: p.cpu() for n, p in _params(learner).items()}
@@ -46,6 +48,7 @@ def _assert_close(reference, other):
             assert torch.equal(params[name], p), name
 
 
+@pytest.mark.slow
 def test_step_compiles_each_gradient_computation_whole_and_matches_eager(eager):
     from torch._dynamo.utils import counters
     torch._dynamo.reset()
@@ -56,6 +59,7 @@ def test_step_compiles_each_gradient_computation_whole_and_matches_eager(eager):
     _assert_close(eager, got)
 
 
+@pytest.mark.slow
 def test_scan_matches_eager(eager):
     _assert_close(eager, _run("train.compile=scan"))
 

@@ -189,7 +189,8 @@ def test_video_frames_come_from_the_file_and_advance_on_masked_steps(tmp_path):
     assert frames.shape == (8, 64, 64, 3)
     assert np.abs(frames.mean(axis=(1, 2)) - np.array(COLORS)).max() < 8
 
-    cfg = env_cfg(task="walker_run", mask_period=3, natural_background=True, background_dir=str(tmp_path))
+    cfg = env_cfg(task="walker_run", mask_period=3, natural_background=True, background_dir=str(tmp_path),
+                  background_test_fraction=0)          # one video: training reads it (no held-out split)
     with MaskedEnv(cfg, seed=0) as env:
         rng = np.random.default_rng(0)
         s, checked = env.reset(), 0

@@ -296,8 +296,12 @@ def test_3b_router_apart_from_cloud_sigkilled(tmp_path):
         procs.start("router1", router)
         time.sleep(1.0)
         procs.start("cloud", cloud_args(run, logdir, connect=f"tcp/127.0.0.1:{rport}", workers=1, extra=NO_EVAL))
-        procs.start("e1", edge_args(run, f"tcp/127.0.0.1:{rport}", "e1", 2, 4, 16, folder))
+        procs.start("e1", edge_args(run, f"tcp/127.0.0.1:{rport}", "e1", 2, 4, 16, folder,
+                                    extra=["edge.step_hz=25"]))     # still acting when the first policy comes
         wait_until(lambda: len(stored_chunks(logdir)[1]) >= 9, 90, procs, "9 stored chunks")
+        # a policy reached the edge before the router goes (a busy machine trains late)
+        wait_until(lambda: any(r.get("weights_publishes", 0) >= 1 for r in records(logdir)), 90, procs,
+                   "the first publish")
         assert procs.procs["e1"][0].poll() is None, "the edge must still be running"
         procs.signal("router1", signal.SIGKILL)
         procs.wait("router1", 10)

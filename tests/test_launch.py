@@ -3,6 +3,7 @@ stand-ins of tests/fake_stack.py; the dashboard is the real one). Every process 
 and is killed by PID at the end."""
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -121,7 +122,10 @@ def test_restart_policy_restarts_then_gives_up(tmp_path, procs):
     assert la.wait(90) == 1, la.text()
     starts = [e for e in events(tmp_path / "logs" / "events.txt") if e[:2] == ("edge-1", "start")]
     assert len(starts) == 3, starts                      # the first run and two restarts
-    assert starts[2][2] - starts[1][2] > starts[1][2] - starts[0][2] > 0.4   # growing back-off
+    # a growing back-off: announced, and waited (a run lasts its 0.3 s before it fails, plus the delay)
+    delays = [float(d) for d in re.findall(r"edge-1 exited with code 5; restarting in ([0-9.]+)s", la.text())]
+    assert delays == [0.5, 1.0], la.text()
+    assert starts[1][2] - starts[0][2] > 0.3 + 0.5 and starts[2][2] - starts[1][2] > 0.3 + 1.0, starts
     state = json.loads((tmp_path / "logs" / "launch-state.json").read_text())
     edge = next(r for r in state["replicas"] if r["name"] == "edge-1")
     assert edge["restarts"] == 2 and edge["exit_code"] == 5

@@ -266,19 +266,30 @@ def test_rank_sigkilled_stops_the_cloud_promptly_naming_it(tmp_path):
         procs.close()
 
 
-def test_torchrun_ranks_train_on_a_stored_replay_in_step(tmp_path):
-    """Under torchrun (CPU, gloo) the group is torchrun's: rank 0 serves, both train every update."""
+def stored_replay(logdir, run="tr"):
+    """A store of 4 episodes of 51 steps at `logdir`/store: 200 policy steps, prefill 50 (debug),
+    then 0.2 updates per step."""
     from selfdreamer.cloud.store import ChunkStore
     from test_transport_cloud import make_chunk
-    logdir = str(tmp_path / "cloud")
     store = ChunkStore(os.path.join(logdir, "store"))
-    for i in range(4):                       # 200 policy steps: prefill 50, then 0.2 updates per step
-        store.put(make_chunk(f"e1-ep{i}", steps=51, run="tr"))
+    for i in range(4):
+        store.put(make_chunk(f"e1-ep{i}", steps=51, run=run))
+
+
+def torchrun_cloud(launch, logdir, run="tr", extra=()):
+    """`torchrun LAUNCH... -m selfdreamer.cloud.cli` at the debug preset on a stored replay, done once
+    the stored steps are trained on (train.steps)."""
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
-    cmd = [torchrun, "--nproc-per-node", "2", "--master-port", str(_free_port()), "-m", "selfdreamer.cloud.cli",
-           "--preset", "debug", "--run-id", "tr", "--workers", "0", "--logdir", logdir, "--deadline", "90",
-           "--listen", f"tcp/127.0.0.1:{_free_port()}",      # train.steps: done once the stored steps are trained on
-           *sets(["train.threads=1", "cloud.stats_every_s=0.5", "train.steps=400"])]
+    return [torchrun, *launch, "-m", "selfdreamer.cloud.cli", "--preset", "debug", "--run-id", run,
+            "--workers", "0", "--logdir", logdir, "--deadline", "90", "--listen", f"tcp/127.0.0.1:{_free_port()}",
+            *sets(["train.threads=1", "cloud.stats_every_s=0.5", "train.steps=400", *extra])]
+
+
+def test_torchrun_ranks_train_on_a_stored_replay_in_step(tmp_path):
+    """Under torchrun (CPU, gloo) the group is torchrun's: rank 0 serves, both train every update."""
+    logdir = str(tmp_path / "cloud")
+    stored_replay(logdir)
+    cmd = torchrun_cloud(["--nproc-per-node", "2", "--master-port", str(_free_port())], logdir)
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=150, start_new_session=True)
     out = done.stdout + done.stderr
     assert done.returncode == 0, out[-4000:]

@@ -152,6 +152,6 @@ def test_the_learner_uses_the_configured_reduction():
         batch = _batch(cfg, 2)
         batch["reward"] = torch.zeros(cfg.train.batch, cfg.train.length)
         out[reduction] = learner.update(batch)
-    N = 2 * cfg.train.batch * (cfg.train.length - 1)          # both views' pairs
+    N = 2 * cfg.train.batch * (cfg.train.length - 1 - cfg.agent.proto.warm_up)   # both views' pairs, no warm-up
     assert out["sum"]["act_t_model"] == pytest.approx(out["mean"]["act_t_model"] * N, rel=1e-4)
     assert out["sum"]["kl_loss"] == pytest.approx(out["mean"]["kl_loss"], rel=1e-5)   # the same first update

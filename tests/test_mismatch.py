@@ -18,7 +18,7 @@ def test_an_edge_with_another_architecture_stops_collecting_and_says_why(tmp_pat
     try:
         procs.start("cloud", cloud_args("mm", str(tmp_path / "cloud"), listen=f"tcp/127.0.0.1:{port}"))
         procs.start("edge", edge_args("mm", f"tcp/127.0.0.1:{port}", "odd", 2, 1, 40, str(tmp_path),
-                                      extra=["model.rssm.deter=8", "edge.deadline_s=40"]))
+                                      extra=["model.rssm.deter=8", "edge.deadline_s=25"]))
         wait_until(lambda: "not collecting training data" in procs.log("edge"), 90, procs, "the edge to stop")
         assert procs.wait("edge", 60) == 1, procs.tail()       # its deadline: it never did the 40 episodes
     finally:

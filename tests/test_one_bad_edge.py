@@ -257,6 +257,13 @@ def test_a_flooder_does_not_own_the_replay():
     assert secure.edge_shares()["edge-2"] == pytest.approx(2 / 3)
     plain = Replay(flood + honest, capacity=0, compressed=False)              # today's proportional sampling
     assert _sampled_share(plain, "edge-2") == pytest.approx(0.9, abs=0.03)
+    # the secure default: min(2 / edges, 1 / edges + 0.05); two edges -> 55%, not all of a batch
+    auto = EdgeShare(1.0, 2.0, 0.05)
+    assert [round(auto.cap_for(n), 4) for n in (1, 2, 3, 10, 20, 40)] == [1.0, 0.55, 0.3833, 0.15, 0.1, 0.05]
+    pair = Replay(_episodes("edge-2", 18, reward=1.0) + _episodes("edge-1", 2, reward=0.0),
+                  capacity=0, compressed=False, edge_share=auto)
+    assert pair.edge_shares()["edge-2"] == pytest.approx(0.55)
+    assert _sampled_share(pair, "edge-2") <= 0.55 + 0.03
     cfg = load_config("debug")
     assert EdgeShare.of(cfg) == EdgeShare()                                   # not secure: proportional
     assert EdgeShare.of(load_config("debug", overrides=["train.max_edge_share=0.25"])) == EdgeShare(0.25)

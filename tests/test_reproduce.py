@@ -79,7 +79,9 @@ def run_main(argv, capsys):
     (["--table", "1", "--set", "train.steps=5"], "--set train.steps: every run sets it from --env-steps"),
     (["--table", "x"], "--table: invalid int value"),
     (["--table", "3", "--vary", "agent.mask_aware"], "--vary 'agent.mask_aware': not KEY=VALUE"),
-    (["--table", "3", "--vary", "train.threads=2"], "--vary train.threads: a resume may change it"),
+    (["--table", "3", "--vary", "train.threads=2"], "--vary train.threads: it only says how a run executes"),
+    (["--table", "3", "--scale", "small", "--vary", "train.eval_eps=5"],
+     "--vary train.eval_eps=5: the table's own setup has that value already"),
     (["--table", "3", "--vary", "agent.algo=tpc"], "--vary agent.algo: every run sets it from --algos"),
     (["--table", "3", "--vary", "agent.act.reduction=max"], "agent.act.reduction: 'max' is not a choice"),
     (["--table", "3", "--vary", "agent.mask_aware=true", "--vary", "agent.mask_aware=true"],
@@ -115,12 +117,13 @@ def test_options_name_the_run_folders_and_resumable_sets_do_not():
     run = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"], threads=1,
                overrides=["train.eval_full=true", " agent.mask_aware = true", "train.threads=2", "train.eval_eps=3",
                           "agent.mask_aware=false"])[0]
-    # sorted by key, a later --set of the same key wins; threads and eval_eps (a resume may change them) are no option
-    assert run.options == ("agent.mask_aware=false", "train.eval_full=true")
-    assert run.name == "finger_spin.selfdreamer.p3.seed0.agent.mask_aware=false+train.eval_full=true"
+    # sorted by key, a later --set of the same key wins; eval_eps changes what the table reports (an option,
+    # though a resume may change it), threads only how the run executes (no option)
+    assert run.options == ("agent.mask_aware=false", "train.eval_eps=3", "train.eval_full=true")
+    assert run.name == "finger_spin.selfdreamer.p3.seed0.agent.mask_aware=false+train.eval_eps=3+train.eval_full=true"
     assert "train.threads=2" in run.overrides and "train.eval_eps=3" in run.overrides
-    only_resumable = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"], overrides=["train.threads=2"])[0]
-    assert only_resumable.name == base.name
+    only_execution = plan(3, ["finger_spin"], ["selfdreamer"], 1, SCALES["small"], overrides=["train.threads=2"])[0]
+    assert only_execution.name == base.name
     odd = plan(4, ["cheetah_run"], ["tpc"], 1, SCALES["small"], overrides=["env.background_max_videos=3",
                                                                            "model.rssm.deter=200"])[0]
     assert odd.name == "cheetah_run.tpc.p1.nat.seed0.env.background_max_videos=3+model.rssm.deter=200"
@@ -147,7 +150,8 @@ def test_full_observation_evaluations_in_records_and_table(tmp_path):
     assert rec["curve_full"] == [[5000, 30.0], [10000, 60.0]] and rec["final_return_full"] == 60.0
     text = table_md(3, [rec], ["finger_spin"], ["selfdreamer"], SCALES["small"], env_steps=run.env_steps,
                     period=3, background="none", mode="single", seeds=1, out=str(tmp_path), options=run.options)
-    assert "| Finger Spin | 20.0 ± 0.00 @ 12,000 (not finished); every frame kept: 60.0 ± 0.00 |" in text, text
+    # `@` the step of the evaluation shown (10,000), not the env steps reached (12,000)
+    assert "| Finger Spin | 20.0 ± 0.00 @ 10,000 (not finished); every frame kept: 60.0 ± 0.00 |" in text, text
     assert "`train.eval_full=true`" in text and "P=1 input" in text
     plain = dict(rec, curve_full=[], final_return_full=None, options=[])
     text = table_md(3, [plain], ["finger_spin"], ["selfdreamer"], SCALES["small"], env_steps=run.env_steps,
@@ -197,6 +201,7 @@ def test_mean_and_band_over_seeds_with_different_eval_steps():
                  "env_steps_max": None}) == "—"
 
 
+@pytest.mark.slow
 def test_a_debug_table_end_to_end_then_skipped_then_resumed(tmp_path, capsys):
     out = tmp_path / "table2"
     argv = ["--table", "2", "--scale", "debug", "--tasks", "cheetah_run", "--algos", "dreamer", "selfdreamer",
@@ -244,6 +249,7 @@ def test_a_debug_table_end_to_end_then_skipped_then_resumed(tmp_path, capsys):
     assert "(1/2 seeds)" in (out / "table.md").read_text()
 
 
+@pytest.mark.slow
 def test_a_debug_cell_as_cloud_and_edge_over_zenoh(tmp_path, capsys):
     out = tmp_path / "dist"
     rc, cap = run_main(["--table", "3", "--scale", "debug", "--tasks", "reacher_easy", "--algos", "dreamerpro",

@@ -25,6 +25,7 @@ def history(logdir):
     return yaml.safe_load((logdir / "config-history.yaml").read_text())
 
 
+@pytest.mark.slow
 def test_cloud_resume_refuses_another_architecture_and_records_allowed_changes(tmp_path):
     logdir = tmp_path / "run"
     first = cloud(logdir, "--preset", "debug")

@@ -68,12 +68,13 @@ def test_secure_run_is_unaffected_by_a_rogue_holding_an_edge_identity(tmp_path, 
                    90, procs, "the cloud to serve")
         assert procs.procs["cloud"][0].poll() is None, procs.tail()
         rogue = subprocess.Popen([PY, os.path.join(HERE, "rogue_peer.py"), server, str(ids / "edges" / "edge-2"),
-                                  "sec", "edge-1", "40", str(tmp_path / "rogue.json")],
+                                  "sec", "edge-1", "40", str(tmp_path / "rogue.json"), str(tmp_path / "stop")],
                                  stdout=open(tmp_path / "rogue.log", "w"), stderr=subprocess.STDOUT)
         for i, edge in enumerate(("edge-1", "edge-2")):
             procs.start(edge, secure_edge("sec", server, edge, 2, i + 1, EPISODES, str(tmp_path), ids))
         for edge in ("edge-1", "edge-2"):
             assert procs.wait(edge, 150) == 0, procs.tail()
+        (tmp_path / "stop").touch()             # the run is over: the rogue may stop once it tried everything
         assert rogue.wait(90) == 0, (tmp_path / "rogue.log").read_text()[-3000:]
         for name in procs.procs:                                          # the legitimate run continues
             assert name.startswith("edge") or procs.procs[name][0].poll() is None, procs.tail()
@@ -118,10 +119,10 @@ from selfdreamer.common.config.net import identity_kwargs
 from selfdreamer.common.identity import load_identity
 from selfdreamer.protocol.session import SessionSpec
 from selfdreamer.protocol.transport import Transport, TransportError
-endpoint, folder, role = sys.argv[1:4]
-kw = identity_kwargs(load_identity(folder)) if folder != "-" else {"tls_root_ca": sys.argv[4]}
+endpoint, folder, role, ca, wait = sys.argv[1:6]
+kw = identity_kwargs(load_identity(folder)) if folder != "-" else {"tls_root_ca": ca}
 try:
-    with Transport.open(SessionSpec(mode="client", connect=(endpoint,), open_timeout_s=3, **kw)) as net:
+    with Transport.open(SessionSpec(mode="client", connect=(endpoint,), open_timeout_s=float(wait), **kw)) as net:
         got = []
         for key in ("selfdreamer/r/weights", "selfdreamer/r/stats/edge/*"):   # what a real edge/cloud declares
             net.subscribe(key, lambda m: got.append([m.key, m.payload.decode()]))
@@ -138,8 +139,9 @@ except TransportError as exc:
 '''
 
 
-def _client(endpoint, folder, role, ca=""):
-    done = subprocess.run([PY, "-c", ROUTER_CLIENT, endpoint, folder, role, ca], capture_output=True,
+def _client(endpoint, folder, role, ca="", wait=10.0):
+    """wait: seconds to get connected (one that must be refused is given less: it waits them out)."""
+    done = subprocess.run([PY, "-c", ROUTER_CLIENT, endpoint, folder, role, ca, str(wait)], capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr[-2000:]
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -153,7 +155,17 @@ def test_standalone_router_applies_the_access_control_and_admits_only_the_ca(tmp
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     endpoint = f"tls/localhost:{port}"
     try:
+        import socket
         import threading
+        import time
+        end = time.monotonic() + 60                 # the router listens before the clients come
+        while True:
+            assert router.poll() is None and time.monotonic() < end, "the router did not start listening"
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.2)
         results = {}
 
         def run(name, *args):
@@ -180,8 +192,8 @@ def test_standalone_router_applies_the_access_control_and_admits_only_the_ca(tmp
         assert ("selfdreamer/r/weights", "weights from cloud") not in dash_got      # but not the weights
 
         # no certificate (the CA only), or a certificate of another CA: no connection at all
-        assert not _client(endpoint, "-", "anon", str(ids / "ca.pem"))["connected"]
-        assert not _client(endpoint, str(other / "edges" / "edge-1"), "edge-1")["connected"]
+        assert not _client(endpoint, "-", "anon", str(ids / "ca.pem"), wait=3)["connected"]
+        assert not _client(endpoint, str(other / "edges" / "edge-1"), "edge-1", wait=3)["connected"]
     finally:
         router.kill()
         router.wait(10)

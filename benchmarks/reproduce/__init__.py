@@ -7,6 +7,10 @@
 - final_eval.py: a distributed run's last evaluation, from the cloud's checkpoint;
 - results.py: the run folders as records, and mean ± std per cell;
 - report.py: table.md and curves.png;
+- cluster.py: --launcher slurm | submitit-local: the runs as one job array through submitit;
+- job.py: one run as a job (CellJob), resumable, requeued on preemption or at its time limit;
+- submissions.py: <out>/jobs/jobs.json, the job ids and the plan of each submission;
+- status.py: --status, each run's state from its folder and its latest job;
 - cli.py: the command.
 """
 from .cli import main

@@ -3,8 +3,9 @@
     python -m selfdreamer.benchmarks.reproduce.final_eval CLOUD_LOGDIR OUT.json [--device cuda]
 
 The same evaluation as the single-process loop's at that env step (deploy/single.py `evaluate`:
-the policy's mode, train.eval_eps episodes of the eval env, seeded as that loop seeds it, the
-edge's own actor loop), on the learner the cloud saved at the end of its budget. Writes
+the policy's mode, train.eval_eps episodes of the eval env, seeded as that loop seeds it, acting
+on a generator seeded from the same eval seed, the edge's own actor loop), on the learner the
+cloud saved at the end of its budget. Writes
 {"env_step", "updates", "eval_return", "eval_return_std", "eval_returns"}.
 """
 from __future__ import annotations

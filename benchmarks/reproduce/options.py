@@ -26,6 +26,8 @@ def child_env() -> dict:
 
 def run_children() -> Children:
     """The runs' subprocesses: in our process group, so that a Ctrl-C in the terminal reaches them
-    too (each checkpoints or stops as it does on its own), stopped with SIGINT (their clean stop);
-    `interrupt()` does the same for a signal sent to this process alone."""
-    return Children(env=child_env(), own_group=False, stop_signal=signal.SIGINT)
+    too (each checkpoints or stops as it does on its own), stopped with SIGTERM (their clean stop:
+    selfdreamer-train checkpoints and exits 130, the cloud and the edges stop cleanly). Not SIGINT:
+    a reproduction started in the background (`nohup ... &`) runs with SIGINT ignored, and so do
+    its runs. `interrupt()` does the same for a signal sent to this process alone."""
+    return Children(env=child_env(), own_group=False, stop_signal=signal.SIGTERM)

@@ -6,7 +6,7 @@ import os
 import numpy as np
 
 from . import paper_tables as paper
-from .plan import Scale
+from .plan import NATURAL, Scale
 from .results import cell
 
 COLORS = {"dreamer": "tab:blue", "tpc": "tab:orange", "dreamerpro": "tab:green", "selfdreamer": "tab:red"}
@@ -25,6 +25,9 @@ def ours(c: dict, full: dict | None = None) -> str:
         return "—"
     lo, hi = c["env_steps_min"], c["env_steps_max"]
     text = f"{_num(c['mean'])} ± {_num(c['std'])} @ {lo:,}" + ("" if lo == hi else f"-{hi:,}")
+    u_lo, u_hi = c.get("updates_min"), c.get("updates_max")
+    if u_lo is not None:
+        text += f" ({u_lo:,} updates)" if u_lo == u_hi else f" ({u_lo:,}-{u_hi:,} updates)"
     if c["n"] < c["runs"]:
         text += f" ({c['n']}/{c['runs']} seeds)"
     if c["done"] < c["runs"]:
@@ -46,11 +49,29 @@ def period_text(table: int, period: int) -> str:
     return text
 
 
-def background_text(background: str) -> str:
+def background_text(background: str, evaluated: str = "") -> str:
+    if background == "none":
+        return "none (the DMC default)"
     if background == "procedural":
-        return ("natural, the procedural moving background of edge/background.py (no --background-dir; "
+        text = ("natural, the procedural moving background of edge/background.py (no --background-dir; "
                 "the paper used natural videos)")
-    return "none (the DMC default)" if background == "none" else f"natural, the videos of `{background}`"
+    else:
+        text = f"natural, the videos of `{background}`"
+    if evaluated:
+        text += f", evaluated on {evaluated}"
+    return text + (f"; every algorithm with DreamerPro's natural-background settings "
+                   f"({', '.join(f'`{x}`' for x in NATURAL)})")
+
+
+def _values(records: list[dict], key: str) -> str:
+    """One value, or each with its run count, of a record field."""
+    seen: dict = {}
+    for r in records:
+        seen[r.get(key)] = seen.get(r.get(key), 0) + 1
+    show = lambda v: f"{v:,}" if isinstance(v, int) and not isinstance(v, bool) else f"{v}"
+    if len(seen) == 1:
+        return show(next(iter(seen)))
+    return ", ".join(f"{show(v)} ({n} runs)" for v, n in seen.items())
 
 
 def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str], scale: Scale, *,
@@ -59,18 +80,23 @@ def table_md(table: int, records: list[dict], tasks: list[str], algos: list[str]
     """The paper's layout: a row per task; per algorithm our column (then one per --vary variant)
     and the paper's."""
     t = paper.TABLES[table]
+    evaluated = _values(records, "eval_background") if records and background != "none" else ""
+    eps = _values(records, "eval_eps") if records else scale.eval_eps
+    every = _values(records, "eval_every") if records else scale.eval_every
+    precision = _values(records, "precision") if records else "32"
     lines = [f"# Table {table} reproduced: {t['caption']}", "",
-             f"**Scale: {scale.name}**: {scale.about}. Budget {env_steps:,} env steps per run; "
-             f"the paper's: {paper.PAPER_ENV_STEPS:,}.", "",
+             f"**Scale: {scale.name}**: {scale.about}. Budget: {env_steps:,} env steps per run "
+             f"(the paper's: {paper.PAPER_ENV_STEPS:,}).", "",
              f"- The paper's numbers: {paper.SOURCE}, Table {table} (final return, mean ± std over runs).",
-             f"- Setting: {period_text(table, period)}; background: {background_text(background)}; "
+             f"- Setting: {period_text(table, period)}; background: {background_text(background, evaluated)}; "
              f"mode: {MODES[mode]}; "
              f"preset `{scale.preset}`; " + (f"seeds 0-{seeds - 1} ({seeds} per cell)." if seeds > 1 else "seed 0 (1 per cell)."),
-             f"- Ours: mean ± std over seeds (numpy, ddof 0) of each run's final eval return (the policy's "
-             f"mode, {scale.eval_eps} episode(s) per eval unless --set train.eval_eps), at the env steps "
-             f"reached (`@ N`)."]
+             f"- Evaluation: every {every} env steps (`train.eval_every`), {eps} episode(s) each "
+             f"(`train.eval_eps`), the policy's mode; precision `train.precision` {precision}.",
+             f"- Ours: mean ± std over seeds (numpy, ddof 0) of each run's final eval return, `@` the env step of "
+             f"that evaluation (a range when the seeds' differ), then the learner's updates by then."]
     if options:
-        lines.append(f"- Options (the --set values that define these runs, beyond the paper's setup): "
+        lines.append(f"- Options (the --set values that differ from the plan's setup and define these runs): "
                      f"{', '.join(f'`{o}`' for o in options)}.")
     if variants:
         lines.append(f"- Variants (--vary): {', '.join(f'`{v}`' for v in variants)}, each over the same setup "

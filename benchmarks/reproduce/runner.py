@@ -10,7 +10,9 @@ saved config; a larger --env-steps extends it) or "new".
 Single-process mode runs `selfdreamer-train` with the run folder as its --logdir; distributed mode
 is in distributed.py. Children stay in our process group (options.run_children), so a Ctrl-C in
 the terminal reaches them too (each checkpoints or stops as it does on its own);
-`Children.interrupt()` does the same for a signal sent to this process alone.
+`Children.interrupt()` sends SIGTERM to each for a signal sent to this process alone (SIGTERM, or
+SIGINT where it is not ignored): a run stops at its next clean point, checkpoints, exits 130, and
+the same command resumes it.
 """
 from __future__ import annotations
 
@@ -142,6 +144,8 @@ def run_all(runs: list[Run], opts: Options, jobs: int, say=print) -> list[Outcom
             say(f"[{i}/{total}] skip   {run.name} (done: {read_done(folder(run, opts))['env_steps']} env steps)")
         elif out.ok:
             say(f"[{i}/{total}] done   {run.name} in {out.wall_s:.0f} s")
+        elif children.stopping.is_set():
+            say(f"[{i}/{total}] stopped {run.name} (exit {out.rc}; the same command resumes it)")
         else:
             say(f"[{i}/{total}] FAILED {run.name} (exit {out.rc}; {os.path.join(folder(run, opts), LOG)}):\n"
                 f"{log_tail(run, opts)}")

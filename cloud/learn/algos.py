@@ -8,7 +8,7 @@ optimisers and the order of an update. An Algorithm holds the rest:
 |---|---|---|---|---|
 | `dreamer` | one | image | decoder | |
 | `dreamerpro` | two shifted | swav, temp, norm | proto, ema_encoder | prototypes normalised, frozen, EMA target |
-| `selfdreamer` | as dreamerpro | + act_action, act_transition | + act (own lr group) | as dreamerpro |
+| `selfdreamer` | as dreamerpro | + act_action, act_transition (x agent.act.scale; warm-up dropped) | + act (own lr group) | as dreamerpro |
 | `tpc` | one | tpc, csc, spc (no KL) | | |
 
 `scales` weighs every term the world model's loss sums (the shared reward and KL included);
@@ -176,7 +176,8 @@ class SelfDreamer(DreamerPro):
         super().__init__(model, agent, action_dim, policy)
         self.act = DualPrototypes(action_dim, model.rssm.deter, agent.act.num_prototypes)
         self.modules["act"] = self.act
-        self.scales.update(act_action=agent.act.scale_action, act_transition=agent.act.scale_transition)
+        a = agent.act                                  # agent.act.scale weighs both terms
+        self.scales.update(act_action=a.scale * a.scale_action, act_transition=a.scale * a.scale_transition)
 
     def param_groups(self, model_lr):
         return [{"params": list(self.act.parameters()), "lr": self.agent.act.lr or model_lr}]
@@ -184,8 +185,8 @@ class SelfDreamer(DreamerPro):
     def losses(self, x, amp, section):
         losses, metrics = super().losses(x, amp, section)
         with section("act"):
-            out = act_losses(self.act.action, self.act.transition,
-                             *transition_pairs(x.action, x.post.deter, x.is_first), reduction=self.agent.act.reduction)
+            pairs = transition_pairs(x.action, x.post.deter, x.is_first, self.agent.proto.warm_up)  # no warm-up
+            out = act_losses(self.act.action, self.act.transition, *pairs, reduction=self.agent.act.reduction)
             losses["act_action"], losses["act_transition"] = out.pop("act_action"), out.pop("act_transition")
         return losses, {**metrics, **out}
 

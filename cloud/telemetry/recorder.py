@@ -3,6 +3,7 @@
     meter = LearnerMeter()
     losses = meter.update(learner, batch)           # timed; its diagnostics averaged until the next row
     meter.stalled("data", "waiting for data: 22 of 50 prefill policy steps")   # logged if it lasts
+    if meter.compiling(learner): ...                # the next update compiles: show why it takes long
     rec = Recorder.of(cfg, logdir)                  # <logdir>/metrics.jsonl (+ tb/)
     row = rec.row({"learner": meter.counters(updates), "replay": ..., ...}, meter.take_losses())
     rec.write(row)
@@ -20,6 +21,7 @@ from selfdreamer.common.metrics import MetricsLogger
 from selfdreamer.protocol import CloudStats, encode, keys
 from selfdreamer.protocol.transport_api import TransportAPI
 
+from ..learn.compile_clock import clock_for
 from ..progress import CloudProgress
 from .schema import eval_at, schedule, stats_row
 
@@ -41,11 +43,33 @@ class LearnerMeter:
         self._counts: dict[str, int] = {}
         self._last: dict[str, float] = {}
         self._stall: list | None = None         # [kind, text, since, show_after_s, level, last logged]
+        self._compile = None                    # the CompileClock of a first update that compiles
+        self._checked = None                    # the learner compiling() last looked at
 
-    def update(self, learner, batch) -> dict:
+    def compiling(self, learner) -> bool:
+        """True (once per learner) before the update that compiles it (train.compile scan/step):
+        the stall (`waiting`) then says so, with the time it took last time; the loop shows it before
+        it calls update(), which records (and logs) how long the compilation took."""
+        if self._checked is learner:
+            return False
+        self._checked = learner
+        self._compile = clock_for(learner)
+        if self._compile is None:
+            return False
+        self.stalled("compiling", self._compile.text())
+        return True
+
+    def update(self, learner, batch, next_batch=None) -> dict:
+        """learner.update(batch, next_batch) timed and its diagnostics summed: `next_batch` (the
+        following update's, when the loop already holds it) starts its copy to the device early."""
         t0 = time.perf_counter()
-        losses = learner.update(batch)
-        self.update_s += time.perf_counter() - t0
+        losses = learner.update(batch) if next_batch is None else learner.update(batch, next_batch=next_batch)
+        seconds = time.perf_counter() - t0
+        self.update_s += seconds
+        if self._compile is not None:
+            clock, self._compile = self._compile, None
+            clock.done(seconds)
+            self.log.info("learner compiled: its first update took %.0f s", seconds)
         for k, v in losses.items():
             if k != "updates":
                 self._sums[k] = self._sums.get(k, 0.0) + float(v)      # a NaN stays NaN: written as null

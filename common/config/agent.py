@@ -1,4 +1,5 @@
 """The learning algorithm: which method, its losses, and the optimisers."""
+import math
 from dataclasses import dataclass, field
 
 from .errors import ConfigError
@@ -18,7 +19,7 @@ class ProtoConfig:                     # DreamerPro's SwAV-style prototypes (ref
     temperature: float = 0.1
     sinkhorn_eps: float = 0.0125
     sinkhorn_iters: int = 3
-    warm_up: int = 1                   # steps dropped from the swav/temp losses
+    warm_up: int = 1                   # steps at each sequence's start dropped from swav, temp and ACT
     ema_tau: float = 0.05
     freeze_iters: int = 10000          # world-model updates with frozen prototypes
     aug_max_delta: float = 3.0         # random shift, pixels
@@ -27,8 +28,12 @@ class ProtoConfig:                     # DreamerPro's SwAV-style prototypes (ref
 @dataclass(frozen=True)
 class ActConfig:                       # SelfDreamer's action-transition dual prototypes (Eqs. 3-6)
     num_prototypes: int = 16           # k (the paper does not give it; see cloud/learn/losses/README.md)
-    scale_action: float = 1.0          # weight of -J_A
-    scale_transition: float = 1.0      # weight of -J_T
+    # the weight on both -J_A and -J_T in the world model's loss (times scale_action / scale_transition):
+    # 1 puts ACT's pull on the RSSM at a few percent of DreamerPro's terms at the paper's batch
+    # (`selfdreamer-bench loss-scale --act-scales`); a finite number >= 0, 0 switches ACT off
+    scale: float = 1.0
+    scale_action: float = 1.0          # weight of -J_A (times scale)
+    scale_transition: float = 1.0      # weight of -J_T (times scale)
     lr: float = 0.0                    # Adam lr of both prototype sets; 0 = optim.model_lr
     # "mean": each sum of Eqs. 4 and 6 divided by its number of terms (O(1), like the KL and reward
     # means); "sum": the paper's literal sums, e.g. J_T's world-model term N = 2B(T-1) = 5000 times
@@ -36,6 +41,9 @@ class ActConfig:                       # SelfDreamer's action-transition dual pr
     reduction: str = "mean"
 
     def __post_init__(self):
+        if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) \
+                or not math.isfinite(self.scale) or self.scale < 0:
+            _refuse("agent.act.scale", f"{self.scale!r} is not a weight (allowed: a finite number >= 0)")
         if self.reduction not in ACT_REDUCTIONS:
             _refuse("agent.act.reduction", f"{self.reduction!r} is not a choice "
                                            f"(allowed: {', '.join(ACT_REDUCTIONS)})")
@@ -70,8 +78,12 @@ class OptimConfig:
 class LossScales:
     swav: float = 1.0
     temp: float = 1.0
-    norm: float = 0.0                  # 0 for standard DMC (norm_off), 1 for natural backgrounds
+    # 0: DreamerPro's standard-DMC runs (its `norm_off` config). Its natural-background runs keep
+    # its default 1; our Table 4 plan sets that (benchmarks/reproduce/plan.py NATURAL), not this default
+    norm: float = 0.0
     kl: float = 1.0
+    # 1: standard DMC. DreamerPro's (and TPC's, Dreamer's) natural-background runs use 1000 (its
+    # `reward_1000` config); again the Table 4 plan sets it, not this default
     reward: float = 1.0
     image: float = 1.0                 # dreamer baseline
 

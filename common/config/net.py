@@ -87,6 +87,7 @@ class CloudConfig:
     # under torchrun the group is torchrun's (WORLD_SIZE). Rank 0 alone serves, publishes, checkpoints.
     learners: int = 1
     learner_timeout_s: float = 600.0           # a rank that stops answering (alive) stops the group after this
+    store_wait_s: float = 60.0                 # ranks > 0 wait this long for rank 0's store token (cloud/storetoken.py)
 
 
 AUTO = "auto"

@@ -11,6 +11,7 @@ import math
 import re
 
 from .agent import ALGOS
+from .env import MASK_JUDGES, parse_mask_budget
 from .errors import ConfigError
 from .net import WEIGHT_DELTAS, parse_min_free_bytes
 from .schema import Config
@@ -129,8 +130,8 @@ def validate(cfg: Config) -> None:
         except (TypeError, ValueError):
             value = math.nan
         if not (0 < value <= 1):
-            raise ConfigError(f"train.max_edge_share: {share!r} is not a share (allowed: auto = twice an equal "
-                              "share with transport.secure, else 1; or a number in (0, 1])")
+            raise ConfigError(f"train.max_edge_share: {share!r} is not a share (allowed: auto = min(2 / edges, "
+                              "1 / edges + 0.05) with transport.secure, else 1; or a number in (0, 1])")
     rate = str(cfg.cloud.edge_rate).strip().lower()
     if rate not in ("auto", "off"):
         try:
@@ -146,7 +147,7 @@ def validate(cfg: Config) -> None:
     if cfg.edge.outbox_max_bytes < largest:
         raise ConfigError(f"edge.outbox_max_bytes: {cfg.edge.outbox_max_bytes} is below the largest chunk this edge "
                           f"can write ({largest} bytes: edge.chunk_steps {cfg.edge.chunk_steps} steps with "
-                          f"uncompressed {cfg.env.image_size}x{cfg.env.image_size} frames at P={cfg.env.mask_period}) "
+                          f"uncompressed {cfg.env.image_size}x{cfg.env.image_size} frames at {_kept_rate(cfg)}) "
                           f"(allowed: >= {largest}); the edge would wait for room forever")
     if cfg.edge.retry_max_s < cfg.edge.retry_min_s:
         raise ConfigError(f"edge.retry_max_s: must be >= edge.retry_min_s ({cfg.edge.retry_min_s}), "
@@ -183,6 +184,7 @@ def validate(cfg: Config) -> None:
     _number("cloud.weights_history_bytes", cfg.cloud.weights_history_bytes, 0, math.inf)
     if not DEVICE_RE.fullmatch(cfg.train.device):
         raise ConfigError(f"train.device: {cfg.train.device!r} is not a device (allowed: cpu, cuda, cuda:N)")
+    _number("cloud.store_wait_s", cfg.cloud.store_wait_s, 0, math.inf)
     if cfg.cloud.learners > 1 and ":" in cfg.train.device:
         raise ConfigError(f"train.device: {cfg.train.device!r} with cloud.learners {cfg.cloud.learners} (allowed: cpu, "
                           "cuda: learner rank r takes cuda:LOCAL_RANK, one GPU each)")
@@ -190,6 +192,7 @@ def validate(cfg: Config) -> None:
         check_masking(cfg.env.mask_period, cfg.env.mask_phase)     # the one masking rule
     except ValueError as exc:
         raise ConfigError(f"{exc} (allowed: 0)") from None
+    _check_adaptive(cfg)
     if cfg.model.encoder.image_size != cfg.env.image_size:
         raise ConfigError(f"model.encoder.image_size: {cfg.model.encoder.image_size} differs from env.image_size "
                           f"{cfg.env.image_size} (allowed: equal; the encoder reads the env's frames)")
@@ -213,12 +216,39 @@ def validate(cfg: Config) -> None:
                           f"transport.{(tls or ['tls_mtls'])[0]}")
 
 
+def _check_adaptive(cfg: Config) -> None:
+    """env.mask and the adaptive rule's keys (edge/frame_judge.py, edge/mask_budget.py)."""
+    from selfdreamer.protocol.masking import MASKS
+    from .tasks import task_kind
+    env = cfg.env
+    _choice("env.mask", env.mask, MASKS)
+    _number("env.mask_max_gap", env.mask_max_gap, 1, MAX_PERIOD)       # it travels as the chunk's period
+    _number("env.mask_threshold", env.mask_threshold, 0, 255, low_ok=False)
+    _choice("env.mask_judge", env.mask_judge, MASK_JUDGES)
+    try:
+        budget = parse_mask_budget(env.mask_budget)
+    except ValueError as exc:
+        raise ConfigError(f"env.mask_budget: {exc} (allowed: off, or bytes per env step > 0)") from None
+    if env.mask == "period" and budget is not None:
+        raise ConfigError(f"env.mask_budget: {env.mask_budget!r} with env.mask 'period' (allowed: off; a budget "
+                          "steers the adaptive rule's threshold: set env.mask=adaptive)")
+    if env.mask_judge == "low" and task_kind(env.task) != "dmc":
+        raise ConfigError(f"env.mask_judge: 'low' with env.task {env.task!r} (allowed: full, auto; only a DMC "
+                          "task renders a small judge image, a Gymnasium env renders at its own size)")
+
+
+def _kept_rate(cfg: Config) -> str:
+    return f"P={cfg.env.mask_period}" if cfg.env.mask == "period" else "every step (env.mask adaptive)"
+
+
 def largest_chunk_bytes(cfg: Config) -> int:
     """An upper bound of one encoded chunk: every kept frame uncompressed (zstd never grows data by
-    more than a few bytes per block), the largest action vector the wire allows, and the header."""
+    more than a few bytes per block; env.mask adaptive: every frame), the largest action vector the
+    wire allows, and the header."""
     from selfdreamer.protocol.messages import MAX_ACTION_DIM
     steps = cfg.edge.chunk_steps
-    frames = -(-steps // cfg.env.mask_period)
+    period = cfg.env.mask_period if cfg.env.mask == "period" else 1      # adaptive may keep every frame
+    frames = -(-steps // period)
     per_step = 4 * (MAX_ACTION_DIM + 2) + 4               # actions, reward, discount, kept index
     return frames * cfg.env.image_size ** 2 * 3 + steps * per_step + (64 << 10)
 

@@ -5,7 +5,10 @@ state after that action (h_i = GRU(h_{i-1}, s_{i-1}, action[i])). So the transit
 action[i+1] is t = h_{i+1} - h_i: pairs (a, t) = (action[i+1], h_{i+1} - h_i) for i = 0..T-2, kept
 only where step i+1 is not an episode start (is_first[i+1]: the state there is reset, and its
 action is the zero vector of the reset step, so there is no transition across the boundary).
-Both augmented views contribute pairs (same actions, different h).
+The learner drops the warm-up, the pairs i < agent.proto.warm_up (1): at a sequence's first step h
+comes from the scan's zero initial state, not from the episode's history, and DreamerPro drops that
+step from its swav and temp losses too. Both augmented views contribute pairs (same actions,
+different h).
 
 Prototypes. k action prototypes c^A in R^n (n = action dim) and k transition prototypes c^T in
 R^m (m = deter dim), both initialised N(0, 1); pair i couples c^A_i with c^T_i.
@@ -32,14 +35,20 @@ from torch import nn
 from selfdreamer.common.layers import l2_normalize
 
 
-def transition_pairs(action: torch.Tensor, deter: torch.Tensor, is_first: torch.Tensor):
-    """(B, T, n), (B, T, m), (B, T) -> actions (N, n), transitions (N, m), mask (N,) with N = B (T-1)."""
+def transition_pairs(action: torch.Tensor, deter: torch.Tensor, is_first: torch.Tensor, warm_up: int = 0):
+    """(B, T, n), (B, T, m), (B, T) -> actions (N, n), transitions (N, m), mask (N,) with
+    N = B (T - 1 - warm_up): the pairs i = warm_up..T-2. `warm_up` drops the pairs that start at
+    one of a sequence's first `warm_up` steps, whose h comes from the scan's zero initial state,
+    not from the episode's history (the learner passes agent.proto.warm_up, as DreamerPro drops
+    those steps from its swav and temp losses)."""
     B, T = action.shape[:2]
     assert deter.shape[:2] == (B, T) and is_first.shape == (B, T), (action.shape, deter.shape,
                                                                     is_first.shape)
-    a = action[:, 1:].reshape(-1, action.shape[-1]).float()
-    t = (deter[:, 1:] - deter[:, :-1]).reshape(-1, deter.shape[-1]).float()
-    mask = (~is_first[:, 1:].bool()).reshape(-1).float()
+    assert warm_up >= 0, warm_up
+    w = min(int(warm_up), max(T - 1, 0))
+    a = action[:, 1 + w:].reshape(-1, action.shape[-1]).float()
+    t = (deter[:, 1 + w:] - deter[:, w:-1]).reshape(-1, deter.shape[-1]).float()
+    mask = (~is_first[:, 1 + w:].bool()).reshape(-1).float()
     return a, t, mask
 
 
@@ -95,6 +104,6 @@ class DualPrototypes(nn.Module):
         self.transition = nn.Parameter(torch.randn(num_prototypes, deter))      # c^T
 
     def forward(self, action: torch.Tensor, deter: torch.Tensor, is_first: torch.Tensor,
-                reduction: str = "mean") -> dict[str, torch.Tensor]:
-        return act_losses(self.action, self.transition, *transition_pairs(action, deter, is_first),
+                reduction: str = "mean", warm_up: int = 0) -> dict[str, torch.Tensor]:
+        return act_losses(self.action, self.transition, *transition_pairs(action, deter, is_first, warm_up),
                           reduction=reduction)
