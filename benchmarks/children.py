@@ -138,3 +138,17 @@ def wait_for_line(path: str, text: str, timeout_s: float, proc: subprocess.Popen
             how = f"exited {proc.returncode}" if proc.poll() is not None else f"not within {timeout_s:g}s"
             raise RuntimeError(f"{os.path.basename(path)}: no {text!r} ({how}):\n{read_log(path)[-3000:]}")
         time.sleep(0.2)
+
+
+def ready_then_go(querier, out: str, go: str, warm=(), match_s: float = 30.0) -> None:
+    """A client child's start (benchmarks/ingest.py, flood.py): wait up to `match_s` until its
+    querier matches the cloud's queryable, send the `warm` payloads untimed, write OUT.ready, then
+    wait for the file GO, which the parent writes once every client is ready (they start together)."""
+    end = time.monotonic() + match_s
+    while not querier.matching() and time.monotonic() < end:
+        time.sleep(0.05)
+    for payload in warm:
+        querier.get(payload)
+    open(out + ".ready", "w").close()
+    while not os.path.exists(go):
+        time.sleep(0.01)

@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from selfdreamer.benchmarks.children import Children, wait_for_line
+from selfdreamer.benchmarks.children import Children, ready_then_go, wait_for_line
 from selfdreamer.benchmarks.table import print_table, write_json
 
 
@@ -54,12 +54,7 @@ def client(args) -> int:
     stats = {"acked": 0, "busy": 0, "other": 0, "acked_at": []}
     with Transport.open(SessionSpec(mode="peer", connect=(args.connect,))) as net:
         q = net.querier(keys.ingest(args.run, args.edge_id), timeout=30)
-        end = time.monotonic() + 30
-        while not q.matching() and time.monotonic() < end:
-            time.sleep(0.05)
-        open(args.out + ".ready", "w").close()
-        while not os.path.exists(args.go):
-            time.sleep(0.01)
+        ready_then_go(q, args.out, args.go)
         t0 = time.time()
         stop_at = time.monotonic() + args.seconds
 

@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from selfdreamer.benchmarks.children import Children, read_log, wait_for_line
+from selfdreamer.benchmarks.children import Children, read_log, ready_then_go, wait_for_line
 from selfdreamer.benchmarks.table import print_table, write_json
 
 
@@ -68,14 +68,7 @@ def flood(args) -> int:
     stats = {"stored": 0, "bytes": 0, "busy": 0, "other": 0, "latency": [], "first": None, "last": None}
     with Transport.open(SessionSpec(mode="peer", connect=(args.connect,))) as net:
         q = net.querier(keys.ingest(args.run, args.edge_id), timeout=30)
-        end = time.monotonic() + 30
-        while not q.matching() and time.monotonic() < end:
-            time.sleep(0.05)
-        for blob in warm:                                  # untimed: lets a training cloud build its learner
-            q.get(blob)
-        open(args.out + ".ready", "w").close()
-        while not os.path.exists(args.go):
-            time.sleep(0.01)
+        ready_then_go(q, args.out, args.go, warm=warm)    # warm: untimed, lets a training cloud build its learner
 
         stop_at = time.monotonic() + args.deadline
 
