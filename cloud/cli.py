@@ -47,7 +47,7 @@ import time
 from selfdreamer.common.config import ConfigError, check_device
 from selfdreamer.common.config import cli
 from selfdreamer.common.runlock import RunLock
-from selfdreamer.protocol.session import TransportError
+from selfdreamer.protocol.transport import Transport, TransportError   # zenoh: no torch
 
 log = logging.getLogger("selfdreamer.cloud")
 
@@ -127,9 +127,9 @@ def main(argv=None) -> int:
     if argv[:1] == ["config"]:
         return print_config(argv[1:])
     args = parse_args(argv)
-    from . import ranks, storetoken                  # torch: imported after --help has answered
+    from .placement import from_env                  # no torch yet: bad input is refused before it loads
     try:
-        placement = ranks.from_env()                 # torchrun's ranks, or a rank our rank 0 spawned
+        placement = from_env()                       # torchrun's ranks, or a rank our rank 0 spawned
     except ValueError as exc:
         return cli.fail("selfdreamer-cloud", exc)
     if placement is not None and placement.world == 1:
@@ -142,6 +142,7 @@ def main(argv=None) -> int:
     try:
         cfg = build_config(args, placement)          # everything is checked before anything is written
         check_device(cfg.train.device)
+        from . import ranks, storetoken              # torch, once the config is known to be good
         ranks.check_devices(cfg.train.device, placement.local_world if placement else cfg.cloud.learners)
         from .session import load_cloud_identity, make_signer, session_spec
         ident = load_cloud_identity(cfg.transport.secure) if cfg.transport.secure else None
@@ -165,7 +166,6 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     device = ranks.rank_device(cfg.train.device, placement.local_rank if placement else 0, cfg.cloud.learners)
 
-    from selfdreamer.protocol.transport import Transport
     from .checkpoint import CheckpointError
     from .server import CloudServer
     server = group = None

@@ -110,3 +110,16 @@ def test_cloud_config_prints_the_resolved_config():
     assert tree["preset"] == "debug" and tree["train"]["batch"] == 3 and tree["env"]["task"] == "walker_run"
     from selfdreamer.common.config import config_from_dict, load_config
     assert config_from_dict(tree) == load_config("debug", overrides=["train.batch=3", "env.task=walker_run"])
+
+
+def test_the_cloud_refuses_a_bad_config_before_it_loads_torch(tmp_path):
+    """A refusal is immediate: the config is checked before torch (seconds to import) is loaded."""
+    code = ("import runpy, sys\n"
+            "sys.argv = ['selfdreamer-cloud', '--set', 'train.batch=-5', '--logdir', sys.argv[1]]\n"
+            "try:\n"
+            "    runpy.run_module('selfdreamer.cloud.cli', run_name='__main__')\n"
+            "except SystemExit as exc:\n"
+            "    print('exit', exc.code, 'torch' in sys.modules)\n")
+    done = subprocess.run([PY, "-c", code, str(tmp_path / "never")], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["exit", "2", "False"], (done.stdout, done.stderr[-2000:])
+    assert "train.batch: must be >= 1, got -5" in done.stderr
