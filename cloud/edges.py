@@ -4,6 +4,8 @@
     roster.attach(transport)        # liveliness tokens, EdgeStats, the cloud's own token
     roster.on_stored(result)        # ingest's callback: a chunk stored the first time
     roster.counters()               # live, seen, periods, bad_messages, parts_dropped
+    roster.max_cloud_lag()          # the edge.max_cloud_lag the live edges pause above (their stats)
+    roster.seen_sites()             # the long links they came over (cloud.sites: the downlink budget's unit)
     roster.take_window()            # training episodes completed and policy lags since the last call
 
 Everything here is fed by transport or ingest threads, so it is behind one lock; the callbacks
@@ -18,12 +20,14 @@ chunks counted in `parts_dropped`; they stay stored and trained on, only the ret
 from __future__ import annotations
 
 import collections
+import fnmatch
 import logging
 import threading
 import time
 
 import numpy as np
 
+from selfdreamer.common.config.net import parse_sites
 from selfdreamer.protocol import EdgeStats, ProtocolError, decode, keys
 from selfdreamer.protocol.transport_api import TransportAPI
 
@@ -33,7 +37,9 @@ MAX_OPEN_EPISODES = 4096       # training episodes with some chunks stored, not 
 
 
 class EdgeRoster:
-    def __init__(self, run_id: str, lag_of=lambda version: None, seen=(), max_open: int = MAX_OPEN_EPISODES):
+    def __init__(self, run_id: str, lag_of=lambda version: None, seen=(), max_open: int = MAX_OPEN_EPISODES,
+                 sites=()):
+        self.sites = parse_sites(sites)           # cloud.sites: (name, glob) pairs
         self.max_open, self.parts_dropped = max(1, int(max_open)), 0
         self.run_id, self.lag_of = run_id, lag_of
         self.live: set[str] = set()
@@ -127,6 +133,14 @@ class EdgeRoster:
         with self._lock:
             return sorted(self.seen)
 
+    def seen_sites(self) -> int:
+        """The long links the edges ever seen came over: one per site of cloud.sites that has one (the
+        first pattern that matches an id names its site), one per other edge."""
+        with self._lock:
+            seen = list(self.seen)
+        return len({next((("site", name) for name, glob in self.sites if fnmatch.fnmatchcase(e, glob)),
+                         ("edge", e)) for e in seen})
+
     def edge_counters(self) -> dict[str, dict]:
         """The last EdgeStats counters of each edge."""
         with self._lock:
@@ -137,6 +151,15 @@ class EdgeRoster:
         with self._lock:
             return [int(c["weights_held_version"]) for e, c in self.stats.items()
                     if e in self.live and np.isfinite(c.get("weights_held_version", np.nan))]
+
+    def max_cloud_lag(self, own: int = 0) -> int:
+        """The edge.max_cloud_lag the live edges pause above (their statistics' max_cloud_lag): the
+        lower median of those > 0, so that a minority cannot move it; `own` (the cloud's own
+        edge.max_cloud_lag) while none reports one. 0: the edges never pause."""
+        with self._lock:
+            limits = sorted(int(c["max_cloud_lag"]) for e, c in self.stats.items()
+                            if e in self.live and np.isfinite(c.get("max_cloud_lag", np.nan)) and c["max_cloud_lag"] > 0)
+        return limits[(len(limits) - 1) // 2] if limits else int(own)
 
     def counters(self) -> dict:
         with self._lock:

@@ -21,9 +21,12 @@ Three kinds of publish are exempt from the budget: the first (an edge must leave
 policy); the next due one after `release()`, which the cloud calls when the edges, paused for the
 learner (edge.max_cloud_lag), are about to go on -- they sent nothing while paused, so the uplink
 did not grow, and without it they would resume acting with the policy of before the pause; and any
-due one once the newest version is HOLD_INTERVALS x `every` updates old, so the budget never holds
-a run at one version for long while the learner moves on. The latter two are counted
-(`budget_exempt`) when the budget would have put them off.
+due one once the newest version is `max_hold` updates old (cloud.publish_max_hold, 200: two
+publish intervals), so the budget never holds a run at one version for long while the learner moves
+on. The latter two are counted (`budget_exempt`) when the budget would have put them off. The hold
+was 10 intervals once: on the main command that kept the edges' data 572 updates behind the learner
+on average (benchmarks/results/time_to_learn_hold10.json; 66 since, time_to_learn.json); the hold
+costs the downlink at most one publish per `max_hold` updates, whatever the uplink.
 
 A publish whose version record cannot be written (a full disk: `try_publish`) is put off for
 RETRY_S and counted (`publish_failures`): publishing unrecorded could reuse a version after a restart.
@@ -89,7 +92,6 @@ REPLY_CACHE = 8               # catch-up deltas kept encoded: edges that missed 
 # quantized 0.11-0.31 for weights_quant_tol 0.1-0.02. Too low a guess overspends one delta, once.
 FIRST_DELTA_GUESS = {"off": 1.0, "lossless": 0.9, "quantized": 0.3}
 LATEST_IDS = 4096             # edge ids whose latest replies are tracked (least recent forgotten)
-HOLD_INTERVALS = 10           # a version HOLD_INTERVALS x `every` updates old is replaced whatever the budget
 RETRY_S = 5.0                 # a publish whose version record could not be written waits this long
 NO_PUBLISHER = {"version": 0.0, "publish_failures": 0.0}    # counters() before the learner (and so a publisher) exists
 
@@ -106,7 +108,10 @@ class WeightsPublisher:
     def __init__(self, transport: TransportAPI, run_id: str, fingerprint: str, *, dtype: str = "float16",
                  every: int = 100, budget: float = 1.0, signer=None, version_file: str | None = None,
                  delta: str = "off", quant_tol: float = 0.0, history_bytes: int = 64 << 20,
-                 full_every_s: float = 0.0, clock=time.monotonic):
+                 full_every_s: float = 0.0, max_hold: int = 0, clock=time.monotonic):
+        if not (isinstance(max_hold, int) and max_hold >= 0):
+            raise ValueError(f"cloud.publish_max_hold: must be an integer >= 0, got {max_hold!r}")
+        self.max_hold = max_hold                # 0: the budget alone decides
         if not (math.isfinite(full_every_s) and full_every_s >= 0):
             raise ValueError(f"cloud.latest_full_every_s: must be >= 0, got {full_every_s}")
         self.full_every_s, self.clock = float(full_every_s), clock
@@ -162,9 +167,11 @@ class WeightsPublisher:
 
     @staticmethod
     def options(cloud_cfg) -> dict:
-        """The keyword arguments of cloud.weights_delta / weights_quant_tol / weights_history_bytes."""
+        """The keyword arguments of cloud.weights_delta / weights_quant_tol / weights_history_bytes /
+        latest_full_every_s / publish_max_hold."""
         return {"delta": cloud_cfg.weights_delta, "quant_tol": cloud_cfg.weights_quant_tol,
-                "history_bytes": cloud_cfg.weights_history_bytes, "full_every_s": cloud_cfg.latest_full_every_s}
+                "history_bytes": cloud_cfg.weights_history_bytes, "full_every_s": cloud_cfg.latest_full_every_s,
+                "max_hold": cloud_cfg.publish_max_hold}
 
     # -- the latest queryable ----------------------------------------------------------------
     def _on_latest(self, req) -> None:
@@ -279,7 +286,7 @@ class WeightsPublisher:
         estimate = self._estimate or self.last_size * FIRST_DELTA_GUESS[self.delta]
         if self.downlink_per_edge(edges) + estimate <= self.budget * uplink_per_edge:
             return True
-        held = updates - self.last_updates >= HOLD_INTERVALS * self.every
+        held = self.max_hold > 0 and updates - self.last_updates >= self.max_hold
         if self._released or held:
             self.budget_exempt += 1
             log.info("weights v%d due over the downlink budget, sent anyway: %s", self.version + 1,

@@ -78,7 +78,7 @@ class CloudServer:
         self.ranks = RankControl(group)
         self.learner: Learner | None = None
         self.publisher: WeightsPublisher | None = None
-        self.edges = EdgeRoster(self.run_id, lag_of=self._lag_of)
+        self.edges = EdgeRoster(self.run_id, lag_of=self._lag_of, sites=cfg.cloud.sites)
         self.evals = EvalSchedule.of(cfg, transport)
         self._restore()
         self.ingest = IngestService.of(cfg, transport, self.pool, space=self.space, on_stored=self.edges.on_stored)
@@ -160,7 +160,8 @@ class CloudServer:
             self.ranks.wait(self.learner)
             return False
         self.limiter.running()
-        if self.learner is None:
+        if self.learner is None:                  # the edges hear what is owed (pretrain) before the long build
+            self.publish_stats()                  # and first update, so edge.max_cloud_lag pauses them at once
             self._build_learner(int(batch["action"].shape[-1]))
         self.ranks.before_update(self.learner)
         if self.meter.compiling(self.learner):
@@ -181,11 +182,12 @@ class CloudServer:
     def _maybe_publish(self) -> None:
         if self.learner is None or self.updates < self.cfg.train.pretrain:
             return
+        self.limiter.edge_max_lag = self.edges.max_cloud_lag(self.cfg.edge.max_cloud_lag)   # the edges' own
         if self.limiter.edges_released(self.policy_steps(), self.updates):
             self.publisher.release()              # they resume acting: with the newest policy
-        seen = max(1, self.edges.seen_count())
-        uplink = self.store.counters()["bytes"] / seen      # all chunks ever stored, like the downlink total
-        if self.publisher.due(self.updates, uplink, seen):
+        links = max(1, self.edges.seen_sites())   # a broadcast crosses each site's link once
+        uplink = self.store.counters()["bytes"] / links     # all chunks ever stored, like the downlink total
+        if self.publisher.due(self.updates, uplink, links):
             self._publish(live_edges=self.edges.live_count())
 
     def _maybe_checkpoint(self) -> None:

@@ -91,6 +91,15 @@ class FrameMasking:
         self.period, self.phase = 1, 0
         return self
 
+    def mask_counters(self) -> dict[str, float]:
+        """The adaptive rule's totals for the edge's statistics (none with "period"): steps judged,
+        frames kept, those the max gap forced, and the threshold now (mask_budget moves it)."""
+        j = self.judge
+        if j is None:
+            return {}
+        return {"mask_judged_steps": float(j.steps), "mask_kept_frames": float(j.kept),
+                "mask_forced_frames": float(j.forced), "mask_threshold": float(j.threshold)}
+
     def _judge_frame(self, i: int) -> np.ndarray:
         raise NotImplementedError(f"{type(self).__name__} renders no small judge image")
 

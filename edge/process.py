@@ -150,8 +150,10 @@ class EdgeProcess:
                "disk_full_pauses": a.disk_full_pauses,
                "act_s": a.act_s, "env_s": a.env_s, "uptime_s": time.monotonic() - self.t0,
                "bad_messages": self.bad_messages, "learner_wait_s": self.learner_wait_s,
+               "max_cloud_lag": self.cfg.edge.max_cloud_lag,   # the cloud releases paused edges by it
                "architecture_mismatch": 1.0 if self.weights.mismatch else 0.0,
                "mask_period": self.env.period}
+        out.update(getattr(self.env, "mask_counters", dict)())   # env.mask adaptive: judged, forced, threshold
         out.update(self.weights.counters())             # weights_bytes, policy_version, swaps, ...
         net = self.net.counters()
         out["net_bytes_out"], out["net_bytes_in"] = net["bytes_out"], net["bytes_in"]

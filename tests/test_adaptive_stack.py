@@ -28,7 +28,11 @@ def test_an_adaptive_edge_s_chunks_pass_the_cloud_s_ingest_and_pad_back(tmp_path
         assert (edge.env.mask, edge.env.period, edge.env.judge.mode) == ("adaptive", 3, "low")
         seen = list(edge.steps(episodes=1))
         assert edge.wait_acked()
-        assert edge.counters()["mask_period"] == 3 and edge.counters()["rejected"] == 0
+        counters = edge.counters()
+        assert counters["mask_period"] == 3 and counters["rejected"] == 0
+        kept_now = sum(s.kept for s in seen)           # the adaptive rule's totals, in the statistics
+        assert counters["mask_judged_steps"] == len(seen) and counters["mask_kept_frames"] == kept_now
+        assert 1 <= counters["mask_forced_frames"] <= kept_now and counters["mask_threshold"] == 1.5
         episode_id = edge.process.episode_log[0][0]
     assert cloud.results and all(r.status == "stored" for r in cloud.results)
     chunks = [cloud.store.load(e) for e in cloud.store.entries()]

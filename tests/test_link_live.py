@@ -1,4 +1,5 @@
-"""selfdreamer-bench link-live on a real debug stack: one arm, one edge through its relay, a few seconds."""
+"""selfdreamer-bench link-live on a real debug stack: one arm, one edge through its relay, a few seconds;
+and the site topology: two edges behind router B, one relay to the cloud."""
 import json
 import os
 
@@ -28,6 +29,21 @@ def test_link_live_one_arm(tmp_path, capsys):
     # the relay is the meter: it sees at least the chunk bytes the edge put on the wire
     assert r["relay_up_bytes"] >= r["edge_wire_bytes"] > 0
     assert f"{r['saving']:.1f}x" in text
+
+
+@pytest.mark.slow                      # a cloud, a relay, router B and two edges for about 20 s
+def test_link_live_site_topology_puts_one_relay_between_router_b_and_the_cloud(tmp_path, capsys):
+    out = tmp_path / "ll.json"
+    assert link_live.main(["--preset", "debug", "--seconds", "4", "--edges", "2", "--modes", "quantized",
+                           "--topology", "site",
+                           "--logdir", str(tmp_path / "logs"), "--json", str(out)]) == 0
+    (r,) = json.loads(out.read_text())["records"]
+    assert r["topology"] == "site" and r["sites"] == [link_live.SITE_OF_EDGES]   # its budget is per site
+    assert len(r["relay_connections"]) == 1                      # router B's link is the only one metered
+    assert (tmp_path / "logs" / "quantized-period-site" / "router-b.log").exists()
+    assert r["relay_up_bytes"] >= r["edge_acked_bytes"] > 0      # both edges' chunks crossed it
+    assert r["edge_weights_bytes"] > 0 and r["wan_down_B_per_edge"] == pytest.approx(r["relay_down_bytes"] / 2)
+    assert "site" in capsys.readouterr().out
 
 
 def test_link_live_rejects_unknown_mode(capsys):

@@ -8,7 +8,7 @@ import pytest
 
 from selfdreamer.cloud.limiter import RateLimiter
 from selfdreamer.cloud.progress import progress_line
-from selfdreamer.cloud.publisher import HOLD_INTERVALS, WeightsPublisher
+from selfdreamer.cloud.publisher import WeightsPublisher
 from selfdreamer.cloud.store import ChunkStore
 from selfdreamer.cloud.telemetry import schema
 from selfdreamer.cloud.telemetry.recorder import LearnerMeter
@@ -197,7 +197,8 @@ def test_the_limiter_releases_the_edges_once_after_a_pause():
 def test_a_release_and_an_old_version_are_exempt_from_the_budget():
     from selfdreamer.common.policy import Policy
     cfg = load_config("debug")
-    pub = WeightsPublisher(FakeNetwork().transport("c"), RUN, "fp", every=10, budget=1.0)
+    assert cfg.cloud.publish_max_hold == 2 * cfg.cloud.publish_every      # the default: two intervals
+    pub = WeightsPublisher(FakeNetwork().transport("c"), RUN, "fp", every=10, budget=1.0, max_hold=30)
     policy = Policy(cfg.model, 6)
     full = pub.publish(policy, 0, 0)
     assert not pub.due(10, uplink_per_edge=full)                    # over the budget
@@ -205,17 +206,29 @@ def test_a_release_and_an_old_version_are_exempt_from_the_budget():
     assert pub.due(10, uplink_per_edge=full) and pub.budget_exempt == 1
     pub.publish(policy, 10, 0)
     assert not pub.due(20, uplink_per_edge=full)                    # one publish per release
-    assert not pub.due(10 + HOLD_INTERVALS * 10 - 1, uplink_per_edge=full)
-    assert pub.due(10 + HOLD_INTERVALS * 10, uplink_per_edge=full) and pub.budget_exempt == 2   # held too long
+    assert not pub.due(10 + 30 - 1, uplink_per_edge=full)
+    assert pub.due(10 + 30, uplink_per_edge=full) and pub.budget_exempt == 2   # held too long
     assert schema.named("publisher", pub.counters())["weights_budget_exempt"] == 2
     assert pub.skipped_budget == 3
+
+
+def test_publish_max_hold_zero_leaves_the_budget_alone_and_a_negative_one_is_refused():
+    from selfdreamer.common.policy import Policy
+    cfg = load_config("debug")
+    pub = WeightsPublisher(FakeNetwork().transport("c"), RUN, "fp", every=10, budget=1.0, max_hold=0)
+    full = pub.publish(Policy(cfg.model, 6), 0, 0)
+    assert not any(pub.due(u, uplink_per_edge=full) for u in (10, 1000, 10 ** 6))
+    assert pub.budget_exempt == 0 and pub.skipped_budget == 3
+    with pytest.raises(ValueError, match="cloud.publish_max_hold"):
+        WeightsPublisher(FakeNetwork().transport("c"), RUN, "fp", max_hold=-1)
 
 
 def test_the_cloud_publishes_the_newest_policy_when_the_edges_resume(tmp_path):
     fill(tmp_path, 4)                                               # 200 policy steps: 31 updates allowed
     server = server_of(cloud_cfg(tmp_path, "cloud.downlink_budget=0.000001"), tmp_path)
     try:
-        server.limiter.edge_max_lag = 28                            # the edges pause above 28 owed updates
+        server.edges.live.add("e1")                                 # its statistics: it pauses above 28 owed
+        server.edges.stats["e1"] = {"max_cloud_lag": 28.0}          # updates (the cloud's own setting is 0)
         train(server, 1)
         assert server.publisher.version == 1                        # the first publish is exempt
         train(server, 1)
@@ -226,6 +239,20 @@ def test_the_cloud_publishes_the_newest_policy_when_the_edges_resume(tmp_path):
         server.close()
     assert server.publisher.version == 2 and server.publisher.last_updates == 3
     assert row["weights_budget_exempt"] == 1 and row["weights_skipped_budget"] >= 1
+    assert server.limiter.edge_max_lag == 28
+
+
+def test_the_pause_limit_is_the_lower_median_the_live_edges_report():
+    from selfdreamer.cloud.edges import EdgeRoster
+    roster = EdgeRoster(RUN)
+    assert roster.max_cloud_lag(own=7) == 7                         # none reports one: the cloud's own
+    roster.live.update({"a", "b", "c", "gone"})
+    roster.stats.update({"a": {"max_cloud_lag": 50.0}, "b": {"max_cloud_lag": 50.0}, "c": {"max_cloud_lag": 1.0},
+                         "gone": {"max_cloud_lag": 2.0}, "old": {"max_cloud_lag": 3.0}})
+    roster.live.discard("gone")
+    assert roster.max_cloud_lag(own=7) == 50                        # one edge saying 1 moves nothing
+    roster.stats.update({"a": {"max_cloud_lag": 0.0}, "b": {}})    # edges that never pause do not count
+    assert roster.max_cloud_lag(own=7) == 1
 
 
 def test_the_readme_documents_each_field_with_the_schemas_meaning():

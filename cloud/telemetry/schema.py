@@ -227,7 +227,7 @@ STATS: tuple[Field, ...] = (
       optional=True),
     F("weights_budget_exempt", "publishes the downlink budget would have postponed but that went out anyway: "
       "the edges resume after a pause for the learner (edge.max_cloud_lag), or the newest version was "
-      "publisher.HOLD_INTERVALS x cloud.publish_every updates old", "publisher.budget_exempt", optional=True),
+      "cloud.publish_max_hold updates old", "publisher.budget_exempt", optional=True),
     F("weights_full_bytes", "with cloud.weights_delta on: broadcast bytes of full snapshots", "publisher.full_bytes",
       optional=True),
     F("weights_delta_bytes", "with cloud.weights_delta on: broadcast bytes of deltas (weights_published_bytes = "

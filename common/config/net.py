@@ -52,6 +52,14 @@ class CloudConfig:
     train_ratio: float = 0.0                   # updates per policy step received; 0 = train_steps / train_every
     publish_every: int = 100                   # at least this many updates between weight publishes
     downlink_budget: float = 1.0               # per edge: weights bytes sent <= this x chunk bytes received
+    # a version this many updates old is replaced at the next due publish whatever the downlink budget
+    # (counted in weights_budget_exempt); 0 = the budget alone decides (cloud/publisher.py)
+    publish_max_hold: int = 200
+    # edges that share a site (one router there, one long link to the cloud: README "Many edges"), as
+    # "NAME=GLOB" over edge ids (fnmatch; the first match wins; other edges are a site each). A broadcast
+    # crosses a site's link once, so the downlink budget is per site: the weights bytes sent <=
+    # cloud.downlink_budget x the chunk bytes the site's edges sent. () = every edge its own site.
+    sites: tuple[str, ...] = ()
     weights_dtype: str = "float16"             # float16, float32 or int8 (per-row scales) on the wire
     # weights as a delta against the version the edges hold (cloud/publisher.py): off (always full),
     # lossless (exact bit-pattern difference) or quantized (within weights_quant_tol x rms, error feedback)
@@ -91,6 +99,23 @@ class CloudConfig:
 
 
 AUTO = "auto"
+
+
+def parse_sites(entries) -> tuple[tuple[str, str], ...]:
+    """cloud.sites: ("lab=robot-*", ...) -> (("lab", "robot-*"), ...). ValueError naming the entry."""
+    out, names = [], set()
+    for i, entry in enumerate(entries):
+        name, sep, pattern = str(entry).partition("=")
+        name, pattern = name.strip(), pattern.strip()
+        if not sep or not name or not pattern:
+            raise ValueError(f"[{i}] {entry!r} is not NAME=GLOB (e.g. lab=robot-*)")
+        if name in names:
+            raise ValueError(f"[{i}] {entry!r}: site {name!r} is named twice")
+        names.add(name)
+        out.append((name, pattern))
+    return tuple(out)
+
+
 WEIGHT_DELTAS = ("off", "lossless", "quantized")   # cloud.weights_delta
 
 

@@ -13,7 +13,7 @@ import re
 from .agent import ALGOS
 from .env import MASK_JUDGES, parse_mask_budget
 from .errors import ConfigError
-from .net import WEIGHT_DELTAS, parse_min_free_bytes
+from .net import WEIGHT_DELTAS, parse_min_free_bytes, parse_sites
 from .schema import Config
 from .tasks import check_task
 from .train import COMPILE_MODES, parse_replay_capacity
@@ -51,7 +51,7 @@ _GE0 = [
     "agent.optim.critic_lr", "edge.episodes", "edge.deadline_s", "edge.step_hz",
     "edge.max_cloud_lag", "cloud.workers", "cloud.batch_workers", "cloud.train_ratio",
     "cloud.checkpoint_every_s", "cloud.deadline_s", "cloud.edge_max_in_flight",
-    "cloud.edge_burst_bytes", "cloud.latest_full_every_s", "cloud.edge_bytes_per_s",
+    "cloud.edge_burst_bytes", "cloud.latest_full_every_s", "cloud.edge_bytes_per_s", "cloud.publish_max_hold",
 ]
 _GT0 = [
     "model.rssm.min_std", "model.actor.min_std", "model.actor.mean_scale", "agent.proto.temperature",
@@ -116,6 +116,10 @@ def validate(cfg: Config) -> None:
     except ValueError as exc:
         raise ConfigError(f"cloud.min_free_bytes: {exc} (allowed: auto = the newest checkpoint's size + "
                           "64 MiB, 0 = no watermark, N bytes)") from None
+    try:
+        parse_sites(cfg.cloud.sites)
+    except ValueError as exc:
+        raise ConfigError(f"cloud.sites{exc} (allowed: NAME=GLOB entries over edge ids, each name once)") from None
     for i, period in enumerate(cfg.cloud.accept_periods):
         _number(f"cloud.accept_periods[{i}]", period, 1, MAX_PERIOD)
     _number("env.camera", cfg.env.camera, -1, math.inf)
