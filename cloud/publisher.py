@@ -25,7 +25,7 @@ due one once the newest version is `max_hold` updates old (cloud.publish_max_hol
 publish intervals), so the budget never holds a run at one version for long while the learner moves
 on. The latter two are counted (`budget_exempt`) when the budget would have put them off. The hold
 was 10 intervals once: on the main command that kept the edges' data 572 updates behind the learner
-on average (benchmarks/results/time_to_learn_hold10.json; 66 since, time_to_learn.json); the hold
+on average (benchmarks/results/time_to_learn_hold10.json; 26 since, time_to_learn.json); the hold
 costs the downlink at most one publish per `max_hold` updates, whatever the uplink.
 
 A publish whose version record cannot be written (a full disk: `try_publish`) is put off for
