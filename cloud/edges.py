@@ -137,6 +137,8 @@ class EdgeRoster:
         """The long links the edges ever seen came over: one per site of cloud.sites that has one (the
         first pattern that matches an id names its site), one per other edge."""
         with self._lock:
+            if not self.sites:                    # the common case: every edge its own link
+                return len(self.seen)
             seen = list(self.seen)
         return len({next((("site", name) for name, glob in self.sites if fnmatch.fnmatchcase(e, glob)),
                          ("edge", e)) for e in seen})
