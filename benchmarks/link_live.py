@@ -1,6 +1,6 @@
 """The whole link measured live: a real cloud and N real edges, every edge through its own byte-counting relay.
 
-    selfdreamer-bench link-live [--preset small] [--seconds 120] [--edges 2] [--modes off quantized]
+    selfdreamer-bench link-live [--preset small] [--seconds 120] [--edges 2] [--modes off lowrank]
         [--mask period adaptive] [--period 2] [--task cheetah_run] [--topology direct site]
         [--set KEY=VALUE ...] [--json FILE]
 
@@ -185,7 +185,7 @@ def parse(argv):
     ap.add_argument("--task", default="cheetah_run")
     ap.add_argument("--seconds", type=float, default=120.0, help="seconds of edge activity per arm")
     ap.add_argument("--edges", type=int, default=2)
-    ap.add_argument("--modes", nargs="+", default=["off", "quantized"], metavar="MODE",
+    ap.add_argument("--modes", nargs="+", default=["off", "lowrank"], metavar="MODE",
                     help=f"cloud.weights_delta modes ({', '.join(WEIGHT_DELTAS)})")
     ap.add_argument("--mask", nargs="+", default=["period"], metavar="RULE",
                     help=f"env.mask rules ({', '.join(MASK_RULES)})")

@@ -2,7 +2,8 @@
 run's consecutive versions, the policy lag they allow under the budget, and the action difference.
 
     selfdreamer-bench weights-delta [--preset paper] [--updates 300] [--batch 4] [--length 16]
-        [--intervals 10 50 100 150 300] [--tols 0.02 0.05 0.07 0.1] [--task cheetah_run] [--period 2]
+        [--intervals 10 50 100 150 300] [--tols 0.02 0.05 0.07 0.1] [--lowrank 0.04 0.06 0.08]
+        [--lowrank-tol 0.07] [--task cheetah_run] [--period 2]
         [--episodes 2] [--threads 1] [--uplink benchmarks/results/link_budget.json] [--level19-from 0]
         [--json FILE]
 
@@ -16,7 +17,9 @@ run's consecutive versions, the policy lag they allow under the budget, and the 
    WeightsPublisher (cloud/publisher.py) publishes the learner's policy every I updates, through the
    real export path (common/weights.py), and a real WeightsReceiver (edge/weights.py) applies each
    broadcast and checks its checksum. Modes: full float16 (cloud.weights_delta=off), lossless delta,
-   quantized delta with error feedback for each tolerance in `--tols` (cloud.weights_quant_tol).
+   quantized delta with error feedback for each tolerance in `--tols` (cloud.weights_quant_tol),
+   low-rank delta with error feedback for each ratio in `--lowrank` (cloud.weights_lowrank_ratio;
+   the tensors too small for factors quantized at `--lowrank-tol`).
 3. Lag under the budget (downlink <= budget x uplink per edge, cloud/publisher.py's rule): the
    uplink per learner update is U = up_B_per_env_step(task, P) x action_repeat / train_ratio, from
    `--uplink` (link_budget.json of the paper preset); a publish every I updates costs B(I) bytes, so
@@ -164,13 +167,15 @@ def run(args) -> dict:
     collect_s = time.perf_counter() - t0
     learner = Learner.of(cfg, action_dim, device="cpu", seed=args.seed)
     fp = fingerprint(cfg.model, action_dim)
-    modes = [("lossless", 0.0)] + [("quantized", tol) for tol in args.tols]
+    modes = [("lossless", 0.0)] + [("quantized", tol) for tol in args.tols] + [("lowrank", r) for r in args.lowrank]
     intervals = [i for i in args.intervals if i <= args.updates]
     cases = []
     for mode, tol in modes:
         for interval in intervals:
             wire = Wire()
-            pub = WeightsPublisher(wire, "bench", fp, every=1, budget=1e9, delta=mode, quant_tol=tol or 0.0)
+            pub = WeightsPublisher(wire, "bench", fp, every=1, budget=1e9, delta=mode,
+                                   quant_tol=args.lowrank_tol if mode == "lowrank" else tol or 0.0,
+                                   lowrank_ratio=tol if mode == "lowrank" else 0.0)
             rx = WeightsReceiver(None, "bench", lambda: Policy(cfg.model, action_dim).eval(), fp)
             cases.append({"mode": mode, "tol": tol, "interval": interval, "pub": pub, "rx": rx, "wire": wire,
                           "sizes": [], "sizes19": [], "encode_s": [], "apply_s": [], "errors": []})
@@ -241,12 +246,13 @@ def run(args) -> dict:
         mine = [c for c in cases if (c["mode"], c["tol"]) == (mode, tol)]
         actions = {str(c["interval"]): diff(c["rx"].current()[0]) for c in mine
                    if c["rx"]._loaded_version == c["pub"].version and args.updates % c["interval"] == 0}
-        rows.append({"mode": mode, "tol": tol,
+        rows.append({"mode": mode, "tol": args.lowrank_tol if mode == "lowrank" else tol,
+                     "ratio": tol if mode == "lowrank" else None,
                      "bytes": {str(c["interval"]): float(np.mean(c["sizes"])) for c in mine},
                      "bytes_all": {str(c["interval"]): c["sizes"] for c in mine},
                      "encode_ms": 1000 * float(np.median([s for c in mine for s in c["encode_s"][1:]])),
                      "apply_ms": 1000 * float(np.median([s for c in mine for s in c["apply_s"][1:]])),
-                     "max_error_over_tol": max((max(c["errors"]) for c in mine), default=None) if tol else None,
+                     "max_error_over_tol": max((max(c["errors"]) for c in mine), default=None) if mode == "quantized" else None,
                      "actions_by_interval": actions,      # each edge's policy at the last update
                      "actions": max(actions.values(), key=lambda d: d["mean"]) if actions else None,
                      "checksum_failures": sum(c["rx"].counters()["weights_delta_bad"] for c in mine)})
@@ -279,6 +285,10 @@ def main(argv=None) -> int:
                     help="updates between consecutive published versions")
     ap.add_argument("--tols", type=float, nargs="+", default=[0.02, 0.05, 0.07, 0.1],
                     help="cloud.weights_quant_tol values of the quantized mode")
+    ap.add_argument("--lowrank", type=float, nargs="*", default=[0.04, 0.06, 0.08],
+                    help="cloud.weights_lowrank_ratio values of the lowrank mode (none: --lowrank with no value)")
+    ap.add_argument("--lowrank-tol", type=float, default=0.07,
+                    help="cloud.weights_quant_tol of the lowrank mode (the tensors too small for factors)")
     ap.add_argument("--task", default="cheetah_run")
     ap.add_argument("--period", type=int, default=2, help="mask period P")
     ap.add_argument("--episodes", type=int, default=2)
@@ -298,11 +308,11 @@ def main(argv=None) -> int:
           f"-> {res['uplink_B_per_update']:.0f} B per update; budget {res['budget']} x uplink, "
           f"publish_every {res['publish_every']}")
     ivs = res["intervals"]
-    head = ("mode", "tol", *[f"B/publish @{i}" for i in ivs], *[f"vs full @{i}" for i in ivs[-1:]],
+    head = ("mode", "tol", "ratio", *[f"B/publish @{i}" for i in ivs], *[f"vs full @{i}" for i in ivs[-1:]],
             "budget interval", "mean lag", "max err/tol", "|da| mean", "|da| max", "encode ms", "apply ms")
     fmt = lambda x, f="{:.3f}": "-" if x is None else f.format(x)     # noqa: E731
     cell = lambda r, i: f"{r['bytes'][str(i)]:,.0f}" if str(i) in r["bytes"] else "-"          # noqa: E731
-    print_table(head, ([r["mode"], fmt(r["tol"], "{:g}"), *[cell(r, i) for i in ivs],
+    print_table(head, ([r["mode"], fmt(r["tol"], "{:g}"), fmt(r.get("ratio"), "{:g}"), *[cell(r, i) for i in ivs],
                         *[f"{r['ratio_vs_full'].get(str(i), math.nan):.3f}" for i in ivs[-1:]],
                         f"{r['budget_interval']:.0f}{'*' if r['extrapolated'] else ''}",
                         f"{r['mean_lag_updates']:.0f}{'*' if r['extrapolated'] else ''}",

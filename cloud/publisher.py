@@ -40,7 +40,10 @@ the history. "lossless": the exact bit-pattern difference of the float16 (float3
 "quantized": tensors of 2+ dims move in steps of 2 x quant_tol x rms towards the learner's float32
 values, so an edge's copy stays within quant_tol x rms (+ one ulp) of them; error feedback: each
 version starts from what the edges hold, so the error never accumulates (protocol/delta.py
-quantized_delta). An edge whose version is not a delta's base asks `weights/latest` with a
+quantized_delta); "lowrank": each weight matrix moves by int8 factors of the best low-rank
+approximation of its difference to the learner's float32 values (rank: `lowrank_ratio` x its
+elements / (rows + cols)), with the same error feedback, and smaller tensors as "quantized"
+(protocol/delta.py lowrank_delta; format version 3). An edge whose version is not a delta's base asks `weights/latest` with a
 WeightsQuery naming its version: the answer is an exact delta from it while it is in the history,
 else a full snapshot (also on join, after a checksum mismatch, or to a query without payload).
 int8 weights are always full.
@@ -79,7 +82,7 @@ from selfdreamer.common.metrics import LogLimiter
 from selfdreamer.common.weights import export_policy, fingerprint
 from selfdreamer.protocol import (PolicyDelta, PolicyWeights, ProtocolError, WeightsQuery, decode, encode,
                                   keys)
-from selfdreamer.protocol.delta import lossless_delta, quantized_delta, tensor_digest
+from selfdreamer.protocol.delta import lossless_delta, lowrank_delta, quantized_delta, tensor_digest
 from selfdreamer.protocol.messages import DELTA_DTYPES
 from selfdreamer.protocol.transport_api import TransportAPI
 
@@ -90,7 +93,8 @@ REPLY_CACHE = 8               # catch-up deltas kept encoded: edges that missed 
 # due()'s guess of the first delta, as a fraction of the full message (then: the last delta's size).
 # Measured (benchmarks/results/weights_delta_paper.json, 100-300 updates apart): lossless 0.84-0.89,
 # quantized 0.11-0.31 for weights_quant_tol 0.1-0.02. Too low a guess overspends one delta, once.
-FIRST_DELTA_GUESS = {"off": 1.0, "lossless": 0.9, "quantized": 0.3}
+# lowrank 0.02-0.04 for weights_lowrank_ratio 0.04-0.08.
+FIRST_DELTA_GUESS = {"off": 1.0, "lossless": 0.9, "quantized": 0.3, "lowrank": 0.05}
 LATEST_IDS = 4096             # edge ids whose latest replies are tracked (least recent forgotten)
 RETRY_S = 5.0                 # a publish whose version record could not be written waits this long
 NO_PUBLISHER = {"version": 0.0, "publish_failures": 0.0}    # counters() before the learner (and so a publisher) exists
@@ -107,7 +111,8 @@ class Held(NamedTuple):
 class WeightsPublisher:
     def __init__(self, transport: TransportAPI, run_id: str, fingerprint: str, *, dtype: str = "float16",
                  every: int = 100, budget: float = 1.0, signer=None, version_file: str | None = None,
-                 delta: str = "off", quant_tol: float = 0.0, history_bytes: int = 64 << 20,
+                 delta: str = "off", quant_tol: float = 0.0, lowrank_ratio: float = 0.0,
+                 history_bytes: int = 64 << 20,
                  full_every_s: float = 0.0, max_hold: int = 0, clock=time.monotonic):
         if not (isinstance(max_hold, int) and max_hold >= 0):
             raise ValueError(f"cloud.publish_max_hold: must be an integer >= 0, got {max_hold!r}")
@@ -123,12 +128,16 @@ class WeightsPublisher:
             raise ValueError(f"cloud.downlink_budget: must be > 0, got {budget}")
         if delta not in DELTA_MODES:
             raise ValueError(f"cloud.weights_delta: {delta!r} is not one of {DELTA_MODES}")
-        if delta == "quantized" and not quant_tol > 0:
-            raise ValueError(f"cloud.weights_quant_tol: must be > 0 with weights_delta 'quantized', got {quant_tol}")
+        if delta in ("quantized", "lowrank") and not quant_tol > 0:
+            raise ValueError(f"cloud.weights_quant_tol: must be > 0 with weights_delta {delta!r}, got {quant_tol}")
+        if delta == "lowrank" and not 0 < lowrank_ratio <= 1:
+            raise ValueError(f"cloud.weights_lowrank_ratio: must be in (0, 1] with weights_delta 'lowrank', "
+                             f"got {lowrank_ratio}")
         self.transport, self.run_id, self.fingerprint = transport, run_id, fingerprint
         self.dtype, self.every, self.budget = dtype, every, budget
         self.delta = delta if dtype in DELTA_DTYPES else "off"    # int8 weights are sent whole
         self.quant_tol, self.history_bytes = float(quant_tol), int(history_bytes)
+        self.lowrank_ratio = float(lowrank_ratio)
         self.signer, self.version_file = signer, version_file
         self._floor = _read_version(version_file)   # newest version ever published under this logdir
         self.version = self._floor              # 0: nothing published yet; the first publish is 1
@@ -167,9 +176,10 @@ class WeightsPublisher:
 
     @staticmethod
     def options(cloud_cfg) -> dict:
-        """The keyword arguments of cloud.weights_delta / weights_quant_tol / weights_history_bytes /
-        latest_full_every_s / publish_max_hold."""
+        """The keyword arguments of cloud.weights_delta / weights_quant_tol / weights_lowrank_ratio /
+        weights_history_bytes / latest_full_every_s / publish_max_hold."""
         return {"delta": cloud_cfg.weights_delta, "quant_tol": cloud_cfg.weights_quant_tol,
+                "lowrank_ratio": cloud_cfg.weights_lowrank_ratio,
                 "history_bytes": cloud_cfg.weights_history_bytes, "full_every_s": cloud_cfg.latest_full_every_s,
                 "max_hold": cloud_cfg.publish_max_hold}
 
@@ -367,12 +377,16 @@ class WeightsPublisher:
 
     # -- building messages ---------------------------------------------------------------------
     def _next_state(self, policy) -> tuple[dict, dict | None]:
-        """(the tensors an edge will hold at the next version, the quantized entries from the
-        current version that make them, or None)."""
+        """(the tensors an edge will hold at the next version, the quantized or low-rank entries from
+        the current version that make them, or None)."""
         prev = self._history.get(self.version)
         if self.delta == "lossless" or prev is None:
             return export_policy(policy, self.dtype), None
-        entries, state = quantized_delta(prev.tensors, export_policy(policy, "float32"), self.quant_tol)
+        target = export_policy(policy, "float32")
+        if self.delta == "lowrank":
+            entries, state = lowrank_delta(prev.tensors, target, self.lowrank_ratio, self.quant_tol)
+        else:
+            entries, state = quantized_delta(prev.tensors, target, self.quant_tol)
         return state, entries
 
     def _broadcast_base(self, held_versions) -> int:

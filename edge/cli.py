@@ -18,7 +18,8 @@ Zenoh: a peer session without a listener, connected to --server (a router: the c
 or a stand-alone deploy/router.py). It opens at once even when the router is down and reconnects by
 itself; chunks wait in the outbox meanwhile. Useful settings (--set): edge.step_hz (keep a real
 device's control rate), edge.max_cloud_lag (pause between episodes while the learner owes more
-updates than this, keeping the train ratio in wall-clock time), edge.nice (0-19: lower this
+updates than this, keeping the train ratio in wall-clock time; the owed updates are read once the
+cloud's statistics count the edge's last episode, at most 15 s after it), edge.nice (0-19: lower this
 process's priority, so that a learner on the same machine gets the cores first; the stacks set
 10), edge.in_flight, edge.chunk_steps,
 edge.outbox_max_bytes (back-pressure bound; at most what the outbox's disk holds at start),

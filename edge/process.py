@@ -28,6 +28,9 @@ from selfdreamer.protocol.transport_api import TransportAPI
 log = logging.getLogger("selfdreamer.edge")
 
 MAX_RETURN_ROWS = 50                   # EdgeStats.returns keeps the latest rows (the cloud dedupes)
+# edge.max_cloud_lag: before the lag check that starts an episode, the cloud's statistics must count
+# this edge's last episode (their policy_steps >= what they said when it started + its steps); at most
+COUNTED_WAIT_S = 15.0
 
 
 def eval_seed(cfg, edge_id: str, request_id: int) -> int:
@@ -99,6 +102,7 @@ class EdgeProcess:
         self._last_eval_id = -1
         self.bad_messages = 0
         self.learner_wait_s = 0.0
+        self._expect_counted: float | None = None   # the cloud's policy_steps once it counts the last episode
         self._mismatch_told = -1e9
         self._told_short = False
         self.stop_reason: str | None = None             # why the loop ended early: "signal" or "deadline"
@@ -217,9 +221,14 @@ class EdgeProcess:
 
     def _wait_for_learner(self) -> None:
         """edge.max_cloud_lag: keep the train ratio in wall-clock terms, like the single-process loop,
-        by not collecting while the learner owes many updates. Stale or missing stats never block."""
+        by not collecting while the learner owes many updates. Stale or missing stats never block.
+        The lag is read only once it counts this edge's last episode (_wait_until_counted): a lag
+        heard before that misses the episode's updates, and the edges would each run several
+        episodes ahead of the learner, which then trains for minutes on data of old policies."""
         limit = self.cfg.edge.max_cloud_lag
         told, t0 = False, time.monotonic()
+        if limit > 0:
+            self._wait_until_counted()
         while limit > 0 and not self._out_of_time():
             lag, heard = self.weights.cloud_lag
             if lag <= limit or time.monotonic() - heard > 10.0:
@@ -230,6 +239,22 @@ class EdgeProcess:
             self.stop.wait(0.1)
         if told:
             self.learner_wait_s += time.monotonic() - t0
+
+    def _wait_until_counted(self) -> None:
+        """Until the cloud's statistics count the last training episode: their `policy_steps` (what
+        the learner's rate limiter counts) reach what they were when it started plus its policy
+        steps; at most COUNTED_WAIT_S, and not at all while no CloudStats came for 10 s (a cloud
+        that is away never blocks the edge: the outbox keeps what it collects). Another edge's
+        episode counted meanwhile can end the wait early, but then the lag holds that episode's
+        updates, so the check that follows still sees the learner behind. Counted in
+        `learner_wait_s` with the pause itself."""
+        expect, self._expect_counted = self._expect_counted, None
+        t0 = time.monotonic()
+        while expect is not None and not self._out_of_time() and time.monotonic() - t0 < COUNTED_WAIT_S:
+            if self.weights.cloud_steps >= expect or time.monotonic() - self.weights.cloud_lag[1] > 10.0:
+                break
+            self.stop.wait(0.05)
+        self.learner_wait_s += time.monotonic() - t0
 
     def _mismatched(self) -> bool:
         """The cloud trains another architecture: collecting with a random policy would only feed it
@@ -290,9 +315,11 @@ class EdgeProcess:
             if self._mismatched():
                 continue
             self._wait_for_learner()
+            counted = self.weights.cloud_steps            # what the cloud counts as this episode starts
             res = yield from self.actor.episode(self.stop)
             if res is None:
                 return
+            self._expect_counted = max(counted, 0.0) + res.steps   # none heard yet: the cloud counted 0
             evaluated = False
             self.returns.append([int(self.actor.env_steps), float(res.ret), int(res.policy_version), 0])
             self.episode_log.append([res.episode_id, res.ret, res.policy_version, res.steps, res.chunks])

@@ -77,6 +77,7 @@ class WeightsReceiver:
         self._record_retry_at = 0.0
         self._announced = (-1, 0.0)        # (version, since) seen in CloudStats
         self.cloud_lag = (0.0, 0.0)        # (updates the learner owes, when heard) from CloudStats
+        self.cloud_steps = -1.0            # the policy steps the cloud's learner counts (CloudStats policy_steps)
         self.mismatch: str | None = None   # why the cloud's weights cannot be used here (architecture)
         self._stop = threading.Event()
         self._fetch_now = threading.Event()
@@ -230,6 +231,7 @@ class WeightsReceiver:
             stats = decode(msg.payload, expect=CloudStats)
         except ProtocolError:
             return
+        self.cloud_steps = float(stats.counters.get("policy_steps", -1.0))
         self.cloud_lag = (float(stats.counters.get("limiter_lag", 0.0)), time.monotonic())
         version = int(stats.counters.get("policy_version", -1))
         if version > self._announced[0]:

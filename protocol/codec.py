@@ -13,10 +13,12 @@ length, msgpack is unpacked with limits (and no repeated map key), and the messa
 field by field. Decoded arrays are read-only views into the decompressed body (no copy). decode()
 reads a signed message but never verifies its signature: that is signing.Verifier's job.
 
-Versions: decode() reads format versions 1 and 2 (messages.FORMAT_VERSIONS; they differ only in
-EpisodeChunk.mask, which version 2 added); encode() writes the lowest version that can carry the
-message (messages.wire_version): 2 for an adaptive EpisodeChunk, 1 for everything else, so a
-message version 1 could express has the same bytes as before version 2 existed.
+Versions: decode() reads format versions 1, 2 and 3 (messages.FORMAT_VERSIONS; version 2 added
+EpisodeChunk.mask, version 3 PolicyDelta's low-rank entries); encode() writes the lowest version
+that can carry the message (messages.wire_version): 2 for an adaptive EpisodeChunk, 3 for a
+PolicyDelta with low-rank entries, 1 for everything else, so a message version 1 could express has
+the same bytes as before version 2 existed. A message that holds what only a later version carries
+than its envelope says is refused (messages.version_problem).
 """
 import math
 import struct
@@ -32,8 +34,8 @@ from .errors import ProtocolError, short
 from .messages import FORMAT_VERSIONS, MAX_BODY_BYTES, KINDS, TYPES, Array, ArrayMap, wire_spec, wire_version
 
 MAGIC = b"SDRM"
-VERSION = FORMAT_VERSIONS[-1]  # the newest format version (2); encode() writes the lowest that fits
-VERSIONS = FORMAT_VERSIONS     # what decode() reads: 1 and 2
+VERSION = FORMAT_VERSIONS[-1]  # the newest format version (3); encode() writes the lowest that fits
+VERSIONS = FORMAT_VERSIONS     # what decode() reads: 1, 2 and 3
 FLAG_ZSTD = 0x01              # bit 0: the payload is one zstd frame (always set)
 FLAG_SIGNED = 0x02            # bit 1: an Ed25519 signature follows the payload (signing.py)
 SIGNATURE_SIZE = 64           # Ed25519 (RFC 8032); not counted in payload_len, not in the crc
@@ -151,7 +153,11 @@ def decode(data, expect=None):
     body = _decompress(payload, body_len)
     header = _unpack_header(body[:header_len])
     raw = _fields(cls, header, body, header_len, version)
-    return cls(**messages.validate(cls(**raw)))
+    values = messages.validate(cls(**raw))
+    problem = messages.version_problem(cls, values, version)
+    if problem:
+        raise ProtocolError(*problem)
+    return cls(**values)
 
 
 def byte_view(data) -> memoryview:
@@ -172,7 +178,7 @@ def _open_envelope(data: memoryview, expect):
         raise ProtocolError("magic", f"{magic!r}, expected {MAGIC!r}")
     if version not in VERSIONS:
         raise ProtocolError("version", f"{version}: this decoder reads format versions "
-                                       f"{' and '.join(map(str, VERSIONS))} only")
+                                       f"{', '.join(map(str, VERSIONS[:-1]))} and {VERSIONS[-1]} only")
     if payload_len > MAX_PAYLOAD_BYTES:
         raise ProtocolError("payload_len", f"{payload_len} exceeds MAX_PAYLOAD_BYTES {MAX_PAYLOAD_BYTES}")
     # bit 1 only sizes the trailer here; whether this kind may be signed is checked with the flags

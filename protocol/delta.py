@@ -4,6 +4,7 @@ that proves it got exactly the cloud's tensors, and how far a quantized copy is 
 
     entries = lossless_delta(base, target)                     # cloud: exact bit-pattern differences
     entries, result = quantized_delta(base, target, tol)       # cloud: steps; result = what edges rebuild
+    entries, result = lowrank_delta(base, target, ratio, tol)  # cloud: low-rank factors of 2+ dim tensors
     tensors = apply_delta(held_tensors, held_version, delta)   # edge: ProtocolError naming the field, or the result
     tensor_digest(tensors)                                     # == delta.checksum when it worked
     delta_error(result, target, tol)                           # <= 1: within quantized_delta's bound
@@ -16,6 +17,11 @@ Entries per tensor of the held version (every one, nothing else):
   is q = ((byte[k // 2] >> 4 * (k % 2)) & 15) - 8, low nibble first; an odd count pads with 8);
   result = dtype(float32(held) + float32(q) * step), each operation rounded once (IEEE 754), so
   every machine gets the same bits; the cloud computes the checksum over exactly that.
+- low-rank (format version 3): int8 U (rows, r) under the name, int8 V (r, cols) under "<name>:v"
+  (cols = the held tensor's elements / rows) and a float32 "<name>:step"; P = U @ V is an exact
+  integer matrix (every partial sum is an integer of magnitude <= r x 128 x 128 <= 2**24, so float32
+  arithmetic in any order computes it exactly), result = dtype(float32(held) + float32(P) * step)
+  with P reshaped to the held tensor's shape, each operation rounded once.
 numpy only: no torch, no zenoh (common/weights.py turns a Policy into these name -> array dicts).
 """
 import hashlib
@@ -25,7 +31,7 @@ import struct
 import numpy as np
 
 from .errors import ProtocolError, short
-from .messages import LOSSLESS_DTYPES, NIBBLES, QUANT_DTYPES, STEP_SUFFIX, PolicyDelta
+from .messages import FACTOR_SUFFIX, LOSSLESS_DTYPES, MAX_RANK, NIBBLES, QUANT_DTYPES, STEP_SUFFIX, PolicyDelta
 
 
 def tensor_digest(tensors: dict) -> str:
@@ -65,6 +71,21 @@ def unpack_nibbles(packed: np.ndarray, shape: tuple, where: str = "PolicyDelta.t
     return (flat[:n] - 8).reshape(shape)
 
 
+def low_rank_product(u: np.ndarray, v: np.ndarray, shape: tuple,
+                     where: str = "PolicyDelta.tensors") -> np.ndarray:
+    """U @ V (int8 factors) as float32 of `shape`, exact: every partial sum is an integer of magnitude
+    <= r x 2**14 <= 2**24, which float32 holds exactly whatever the order of the additions.
+    ProtocolError when the factors do not fit a held tensor of `shape`."""
+    shape = tuple(shape)
+    rows = shape[0] if len(shape) >= 2 else 0
+    cols = int(np.prod(shape[1:])) if rows else 0
+    if len(shape) < 2 or u.shape != (rows, u.shape[1]) or v.shape != (u.shape[1], cols):
+        raise ProtocolError(where, f"low-rank factors U {short(u.shape)} and V {short(v.shape)}, but the held "
+                                   f"tensor of shape {short(shape)} needs U (rows {rows or '-'}, r) and V (r, "
+                                   f"{cols or '-'}) with 2+ dimensions")
+    return (u.astype(np.float32) @ v.astype(np.float32)).reshape(shape)
+
+
 def _rebuild(base: np.ndarray, q: np.ndarray, step: np.float32, dtype: np.dtype) -> np.ndarray:
     """dtype(float32(base) + float32(q) * step), each operation rounded once. A hostile step may
     overflow to inf (or inf - inf to NaN): no warning, the caller refuses any non-finite result."""
@@ -88,7 +109,7 @@ def apply_delta(held: dict, held_version: int, delta: PolicyDelta) -> dict[str, 
         raise ProtocolError("PolicyDelta.base_version", f"{delta.base_version}, but this edge holds version "
                                                         f"{held_version}")
     field = "PolicyDelta.tensors"
-    names = {n for n in delta.tensors if not n.endswith(STEP_SUFFIX)}
+    names = {n for n in delta.tensors if not n.endswith((STEP_SUFFIX, FACTOR_SUFFIX))}
     unknown, missing = sorted(names - set(held)), sorted(set(held) - names)
     if unknown:
         raise ProtocolError(field, f"unknown tensor names {short(unknown)}: version {held_version} has no such tensor")
@@ -101,12 +122,15 @@ def apply_delta(held: dict, held_version: int, delta: PolicyDelta) -> dict[str, 
         entry, where = delta.tensors[name], f"{field}[{name!r}]"
         if base.dtype != dtype:
             raise ProtocolError("PolicyDelta.dtype", f"{delta.dtype}, but the held tensor {name!r} is {base.dtype}")
-        if entry.dtype == NIBBLES:
+        factor = delta.tensors.get(name + FACTOR_SUFFIX)
+        if factor is not None:
+            entry = low_rank_product(entry, factor, base.shape, where)
+        elif entry.dtype == NIBBLES:
             entry = unpack_nibbles(entry, base.shape, where)
         elif entry.shape != base.shape:
             raise ProtocolError(where, f"shape {short(entry.shape)} ({entry.nbytes} bytes), but the held tensor's "
                                        f"is {short(base.shape)} ({base.nbytes} bytes)")
-        if entry.dtype in QUANT_DTYPES:
+        if factor is not None or entry.dtype in QUANT_DTYPES:
             result = _rebuild(base, entry, np.float32(delta.tensors[name + STEP_SUFFIX]), dtype)
         else:
             bits = LOSSLESS_DTYPES[delta.dtype]
@@ -171,6 +195,63 @@ def quantized_delta(base: dict, target: dict, tol: float) -> tuple[dict[str, np.
         entries.update(lossless_delta({name: b}, {name: exact}))
         result[name] = exact
     return entries, result
+
+
+def lowrank_delta(base: dict, target: dict, ratio: float, tol: float) -> tuple[dict[str, np.ndarray],
+                                                                               dict[str, np.ndarray]]:
+    """(entries, result): each tensor of 2+ dims (rows = its first dim, cols = the rest) moves from
+    `base` (what the edge holds) by the best rank-r approximation of the difference to `target`
+    (the learner's float32 values; truncated SVD), r = floor(ratio x rows x cols / (rows + cols))
+    <= MAX_RANK, so the factors hold about `ratio` x the tensor's elements, sent as int8 factors
+    U = rint(U_r sqrt(S_r) / a), V = rint(sqrt(S_r) V_r^T / b) (a, b: each factor's peak / 127) with
+    step a x b. Error feedback: the next delta starts from `result`, so what a publish leaves out
+    (the smaller singular directions, the factors' rounding) is sent later and never accumulates.
+    A tensor where r < 1 (too small for factors to pay) is quantized as quantized_delta does with
+    `tol`; 0- and 1-dim tensors are exact. `result` is exactly what apply_delta rebuilds."""
+    entries, result, small = {}, {}, {}
+    for name, b in base.items():
+        w = np.asarray(target[name], np.float32)
+        assert w.shape == b.shape, (name, w.shape, b.shape)
+        rank = 0
+        if w.ndim >= 2 and w.size:
+            rows, cols = w.shape[0], w.size // w.shape[0]
+            rank = min(MAX_RANK, rows, cols, int(ratio * rows * cols / (rows + cols)))
+        factors = _factors(w - b.astype(np.float32), rank) if rank >= 1 else None
+        if factors is None:
+            small[name] = b
+            continue
+        u, v, step = factors
+        r = _rebuild(b, low_rank_product(u, v, b.shape), step, b.dtype)
+        if not np.isfinite(r).all():
+            small[name] = b
+            continue
+        entries[name], entries[name + FACTOR_SUFFIX], entries[name + STEP_SUFFIX] = u, v, np.array(step)
+        result[name] = r
+    if small:
+        e, r = quantized_delta(small, target, tol)
+        entries.update(e)
+        result.update(r)
+    return entries, result
+
+
+def _factors(diff: np.ndarray, rank: int):
+    """int8 U (rows, rank), V (rank, cols) and a float32 step with step x U @ V ~ the best rank-`rank`
+    approximation of `diff` (rows x cols); None where the difference is 0 or not finite, or the SVD
+    does not converge (the caller then quantizes the tensor)."""
+    matrix = diff.reshape(diff.shape[0], -1)
+    if not np.isfinite(matrix).all() or not np.any(matrix):
+        return None
+    try:
+        u, s, vt = np.linalg.svd(matrix, full_matrices=False)
+    except np.linalg.LinAlgError:
+        return None
+    root = np.sqrt(s[:rank])
+    left, right = u[:, :rank] * root, root[:, None] * vt[:rank]
+    a, b = float(np.abs(left).max()) / 127.0, float(np.abs(right).max()) / 127.0
+    step = np.float32(a * b)
+    if not (a > 0 and b > 0 and np.isfinite(step) and step > 0):
+        return None
+    return (np.rint(left / a).astype(np.int8), np.rint(right / b).astype(np.int8), step)
 
 
 def delta_error(result: dict, target: dict, tol: float) -> float:

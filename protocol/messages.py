@@ -8,7 +8,9 @@ The codec never interprets field values itself: it packs what the spec says and 
 
 Format versions (protocol/README.md section 1): ADDED_IN names the fields a later version added
 (EpisodeChunk.mask in version 2); `wire_spec(cls, version)` is a kind's fields in that version, and
-`wire_version(cls, values)` the lowest version that can carry a message, the one the encoder writes.
+`wire_version(cls, values)` the lowest version that can carry a message, the one the encoder writes
+(3 for a PolicyDelta with low-rank entries, which version 3 added); decode refuses a message that
+needs a later version than its envelope says.
 
 The caps below are part of the wire contract (protocol/README.md lists them): a decoder refuses
 anything larger before allocating for it.
@@ -46,9 +48,13 @@ STEP_SUFFIX = ":step"        # PolicyDelta: "<name>:step" (float32 scalar) is th
 LOSSLESS_DTYPES = {"float16": np.dtype(np.uint16), "float32": np.dtype(np.uint32)}   # bit-pattern differences
 NIBBLES = np.dtype(np.uint8)  # quantized, two 4-bit steps per byte: q = nibble - 8, low nibble first
 QUANT_DTYPES = (NIBBLES, np.dtype(np.int8), np.dtype(np.int16))                      # steps of "<name>:step"
+# PolicyDelta, format version 3: int8 "<name>" (rows, r) and "<name>:v" (r, cols) with "<name>:step" are a
+# low-rank delta, result = dtype(float32(base) + float32(U @ V) * step), U @ V exact (|partial sums| <= 2^24)
+FACTOR_SUFFIX = ":v"
+MAX_RANK = 1_024
 CHECKSUM_LEN = 64            # PolicyDelta.checksum: lowercase hex sha256 (protocol/delta.py tensor_digest)
 ACK_STATUSES = ("stored", "duplicate", "rejected")
-FORMAT_VERSIONS = (1, 2)     # the envelope versions this package reads; it writes the lowest that fits
+FORMAT_VERSIONS = (1, 2, 3)  # the envelope versions this package reads; it writes the lowest that fits
 
 
 # ---------------------------------------------------------------- messages
@@ -464,9 +470,24 @@ def wire_spec(cls, version: int) -> tuple:
 
 def wire_version(cls, values: dict) -> int:
     """The lowest format version that can carry a `cls` message of these field `values`: 2 for an
-    EpisodeChunk of mask "adaptive", else 1 (so every message version 1 could express still has
-    the bytes it had before version 2)."""
-    return 2 if cls is EpisodeChunk and values.get("mask", "period") != "period" else 1
+    EpisodeChunk of mask "adaptive", 3 for a PolicyDelta with a low-rank entry ("<name>:v"), else 1
+    (so every message version 1 could express still has the bytes it had before version 2)."""
+    if cls is EpisodeChunk and values.get("mask", "period") != "period":
+        return 2
+    if cls is PolicyDelta and any(n.endswith(FACTOR_SUFFIX) for n in values.get("tensors") or ()):
+        return 3
+    return 1
+
+
+def version_problem(cls, values: dict, version: int) -> tuple[str, str] | None:
+    """(field, why) when a message of format `version` holds what only a later version can carry
+    (a field a later version added is refused by the header check instead), else None."""
+    if cls is PolicyDelta and version < 3:
+        names = sorted(n for n in values.get("tensors") or () if n.endswith(FACTOR_SUFFIX))
+        if names:
+            return (f"PolicyDelta.tensors[{names[0]!r}]",
+                    f"low-rank factors are in PolicyDelta from format version 3 on (this message is version {version})")
+    return None
 
 
 def _check_chunk(m: EpisodeChunk, dims):
@@ -534,11 +555,13 @@ def _check_weights(m: PolicyWeights, dims):
 def _check_delta(m: PolicyDelta, dims):
     """base_version < version. Each entry: a bit-pattern difference (uint16 for float16, uint32 for
     float32), or steps (uint8: two 4-bit steps per byte, 1 dimension; int8; int16) with a float32
-    scalar "<name>:step" > 0; a step entry belongs to such a tensor; nothing else. Whether the
-    names and shapes are the base's is checked where the base is known (protocol/delta.py)."""
+    scalar "<name>:step" > 0, or a low-rank pair (int8 "<name>" (rows, r) and "<name>:v" (r, cols),
+    1 <= r <= MAX_RANK) with its step; a step or factor entry belongs to such a tensor; nothing else.
+    Whether the names and shapes are the base's is checked where the base is known (protocol/delta.py)."""
     if m.base_version >= m.version:
         raise ProtocolError("PolicyDelta.base_version", f"{m.base_version} is not below version {m.version}")
     field, lossless = "PolicyDelta.tensors", LOSSLESS_DTYPES[m.dtype]
+    int8 = np.dtype(np.int8)
     for tensor_name, array in m.tensors.items():
         where = f"{field}[{tensor_name!r}]"
         if tensor_name.endswith(STEP_SUFFIX):
@@ -549,6 +572,15 @@ def _check_delta(m: PolicyDelta, dims):
                 raise ProtocolError(where, f"{array.dtype} {short(array.shape)}, expected a float32 scalar ()")
             if not array > 0:
                 raise ProtocolError(where, f"the step must be > 0, got {float(array)!r}")
+        elif tensor_name.endswith(FACTOR_SUFFIX):
+            u = m.tensors.get(tensor_name[:-len(FACTOR_SUFFIX)])
+            if u is None or u.dtype != int8 or u.ndim != 2:
+                raise ProtocolError(where, "a low-rank factor V without its int8 factor U of 2 dimensions")
+            if array.dtype != int8 or array.ndim != 2:
+                raise ProtocolError(where, f"{array.dtype} {short(array.shape)}: the factor V must be int8 (r, cols)")
+            if array.shape[0] != u.shape[1] or not 1 <= array.shape[0] <= MAX_RANK:
+                raise ProtocolError(where, f"V of shape {short(array.shape)} after U of shape {short(u.shape)}: the "
+                                           f"rank (U's columns, V's rows) must agree and be 1..{MAX_RANK}")
         elif array.dtype in QUANT_DTYPES:
             if tensor_name + STEP_SUFFIX not in m.tensors:
                 raise ProtocolError(where, f"{array.dtype} steps without {tensor_name + STEP_SUFFIX!r}")

@@ -159,3 +159,46 @@ def test_the_edge_refuses_a_bad_env_before_it_touches_the_network(tmp_path):
         api.Edge(task="tests.tiny_env:make_discrete", preset="debug", transport=t, outbox=str(tmp_path / "o"))
     assert not net.tokens and not net.services and not net.subs
     assert not (tmp_path / "o").exists()
+
+
+def test_a_paused_edge_waits_until_the_cloud_counts_its_last_episode(tmp_path, caplog):
+    """edge.max_cloud_lag: the lag that decides the next episode must already count the last one
+    (the statistics' policy_steps include its steps), so an edge never runs episodes ahead of a
+    slow learner on statistics that predate its own data."""
+    import time
+
+    from selfdreamer.protocol import CloudStats, encode
+    net, cloud = cloud_for(tmp_path, "tests.tiny_env:make")
+    owed = {"done": 0}                      # updates the fake learner has made
+    stop = threading.Event()
+    pub = net.transport("cloud-stats")
+
+    def stats_loop():                       # a learner at 1 update per policy step that makes none
+        while not stop.wait(0.1):
+            stored = sum(1 for r in list(cloud.results) if r.status == "stored")
+            lag = 8.0 * stored - owed["done"]                     # 2 chunks of 8 steps per episode
+            counted = 15.0 * (stored // 2)                        # 15 policy steps (+ the reset step) each
+            pub.put(keys.cloud_stats(RUN), encode(CloudStats(RUN, time.time(), {"limiter_lag": lag,
+                                                                                "policy_steps": counted}, {}, [])))
+
+    threading.Thread(target=stats_loop, daemon=True).start()
+    caplog.set_level(logging.INFO)
+    try:
+        with api.Edge(task="tests.tiny_env:make", mask_period=2, preset="debug", edge_id="e1",
+                      **{**edge_kw(net, tmp_path), "overrides": QUICK + ["edge.max_cloud_lag=4"]}) as edge:
+            done = []
+            runner = threading.Thread(target=lambda: done.append(edge.run(episodes=2)), daemon=True)
+            runner.start()
+            deadline = time.monotonic() + 30
+            while "pausing the environment" not in caplog.text and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(1.0)                 # a second episode would be well under way by now
+            assert "learner owes 16 updates (> edge.max_cloud_lag 4): pausing the environment" in caplog.text
+            assert edge.counters()["episodes"] == 1
+            assert len({r.episode_id for r in cloud.results if r.status == "stored"}) == 1
+            owed["done"] = 16                  # the learner catches up: the edge goes on
+            runner.join(30)
+            assert done == [0] and edge.counters()["episodes"] == 2
+            assert edge.counters()["learner_wait_s"] >= 1.0
+    finally:
+        stop.set()

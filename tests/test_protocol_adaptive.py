@@ -78,7 +78,7 @@ def test_a_version_1_message_of_the_old_encoder_still_decodes_and_is_written_the
     chunk = decode(GOLDEN_V1, expect=EpisodeChunk)
     assert chunk == golden_chunk() and chunk.mask == "period"
     assert encode(golden_chunk()) == GOLDEN_V1                    # period chunks keep version 1, byte for byte
-    assert version_of(GOLDEN_V1) == 1 and codec.VERSIONS == (1, 2) and codec.VERSION == 2
+    assert version_of(GOLDEN_V1) == 1 and codec.VERSIONS == (1, 2, 3) and codec.VERSION == 3
 
 
 def test_only_an_adaptive_chunk_is_written_as_version_2():
@@ -99,8 +99,8 @@ def test_the_mask_field_belongs_to_version_2_only():
         decode(forge(adaptive(), version=2, add={"mask": "random"}))
     with rejects("EpisodeChunk.mask", "is not one of"):
         encode(adaptive(mask="random"))
-    with rejects("version", "reads format versions 1 and 2 only"):
-        decode(forge(golden_chunk(), version=3))
+    with rejects("version", "reads format versions 1, 2 and 3 only"):
+        decode(forge(golden_chunk(), version=4))
     # a version 1 header read as version 1 without mask: the period rule checks it
     assert decode(forge(golden_chunk(), version=1)).mask == "period"
 

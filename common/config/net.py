@@ -38,7 +38,9 @@ class EdgeConfig:
     stats_every_s: float = 2.0
     deadline_s: float = 0.0                    # stop after this long (0 = none); with --episodes, fail
     step_hz: float = 0.0                       # pace policy steps like a real device (0 = as fast as possible)
-    max_cloud_lag: int = 0                     # pause between episodes while the learner owes more updates (0 = off)
+    # pause between episodes while the learner owes more updates (0 = off), read once the cloud's
+    # statistics count the edge's last episode (edge/process.py _wait_until_counted)
+    max_cloud_lag: int = 0
     nice: int = 0                              # selfdreamer-edge raises its niceness by this (0-19) at start: on a
                                                # machine shared with the learner, the edges yield the cores to it
 
@@ -62,9 +64,13 @@ class CloudConfig:
     sites: tuple[str, ...] = ()
     weights_dtype: str = "float16"             # float16, float32 or int8 (per-row scales) on the wire
     # weights as a delta against the version the edges hold (cloud/publisher.py): off (always full),
-    # lossless (exact bit-pattern difference) or quantized (within weights_quant_tol x rms, error feedback)
-    weights_delta: str = "quantized"
+    # lossless (exact bit-pattern difference), quantized (within weights_quant_tol x rms, error feedback)
+    # or lowrank (int8 low-rank factors of each weight matrix's change, error feedback; wire format 3)
+    weights_delta: str = "lowrank"
     weights_quant_tol: float = 0.07            # quantized: |edge - cloud| <= this x rms of each tensor (+ 1 ulp)
+    # lowrank: a matrix of rows x cols elements gets rank floor(this x rows x cols / (rows + cols)), i.e.
+    # factors of about this fraction of its elements (int8); smaller ones are quantized (weights_quant_tol)
+    weights_lowrank_ratio: float = 0.06
     weights_history_bytes: int = 64 << 20      # published versions kept as delta bases (paper: ~11 at float16)
     stats_every_s: float = 2.0
     max_chunk_bytes: int = 32 << 20            # larger chunks are rejected (zenoh drops > max_message_bytes)
@@ -116,7 +122,7 @@ def parse_sites(entries) -> tuple[tuple[str, str], ...]:
     return tuple(out)
 
 
-WEIGHT_DELTAS = ("off", "lossless", "quantized")   # cloud.weights_delta
+WEIGHT_DELTAS = ("off", "lossless", "quantized", "lowrank")   # cloud.weights_delta
 
 
 def parse_min_free_bytes(value) -> int | str:

@@ -185,6 +185,7 @@ def validate(cfg: Config) -> None:
     _choice("cloud.weights_dtype", cfg.cloud.weights_dtype, WEIGHT_DTYPES)
     _choice("cloud.weights_delta", cfg.cloud.weights_delta, WEIGHT_DELTAS)
     _number("cloud.weights_quant_tol", cfg.cloud.weights_quant_tol, 0, 1, low_ok=False)
+    _number("cloud.weights_lowrank_ratio", cfg.cloud.weights_lowrank_ratio, 0, 1, low_ok=False)
     _number("cloud.weights_history_bytes", cfg.cloud.weights_history_bytes, 0, math.inf)
     if not DEVICE_RE.fullmatch(cfg.train.device):
         raise ConfigError(f"train.device: {cfg.train.device!r} is not a device (allowed: cpu, cuda, cuda:N)")
