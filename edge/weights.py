@@ -231,8 +231,9 @@ class WeightsReceiver:
             stats = decode(msg.payload, expect=CloudStats)
         except ProtocolError:
             return
-        self.cloud_steps = float(stats.counters.get("policy_steps", -1.0))
+        # the lag first: whoever sees the new policy_steps (edge/process.py) then reads a lag as new
         self.cloud_lag = (float(stats.counters.get("limiter_lag", 0.0)), time.monotonic())
+        self.cloud_steps = float(stats.counters.get("policy_steps", -1.0))
         version = int(stats.counters.get("policy_version", -1))
         if version > self._announced[0]:
             self._announced = (version, time.monotonic())

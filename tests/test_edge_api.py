@@ -186,6 +186,9 @@ def test_a_paused_edge_waits_until_the_cloud_counts_its_last_episode(tmp_path, c
     try:
         with api.Edge(task="tests.tiny_env:make", mask_period=2, preset="debug", edge_id="e1",
                       **{**edge_kw(net, tmp_path), "overrides": QUICK + ["edge.max_cloud_lag=4"]}) as edge:
+            deadline = time.monotonic() + 30
+            while not edge.process.weights.cloud_lag[1] and time.monotonic() < deadline:
+                time.sleep(0.05)            # the edge hears the cloud before it starts (unheard: no wait)
             done = []
             runner = threading.Thread(target=lambda: done.append(edge.run(episodes=2)), daemon=True)
             runner.start()

@@ -34,7 +34,8 @@ def test_link_live_one_arm(tmp_path, capsys):
 @pytest.mark.slow                      # a cloud, a relay, router B and two edges for about 20 s
 def test_link_live_site_topology_puts_one_relay_between_router_b_and_the_cloud(tmp_path, capsys):
     out = tmp_path / "ll.json"
-    assert link_live.main(["--preset", "debug", "--seconds", "4", "--edges", "2", "--modes", "quantized",
+    # 8 s: the edges must get the first publish through router B even when the suite loads the CPUs
+    assert link_live.main(["--preset", "debug", "--seconds", "8", "--edges", "2", "--modes", "quantized",
                            "--topology", "site",
                            "--logdir", str(tmp_path / "logs"), "--json", str(out)]) == 0
     (r,) = json.loads(out.read_text())["records"]
