@@ -167,17 +167,18 @@ def run(args) -> dict:
     collect_s = time.perf_counter() - t0
     learner = Learner.of(cfg, action_dim, device="cpu", seed=args.seed)
     fp = fingerprint(cfg.model, action_dim)
-    modes = [("lossless", 0.0)] + [("quantized", tol) for tol in args.tols] + [("lowrank", r) for r in args.lowrank]
+    modes = ([("lossless", 0.0, None)] + [("quantized", tol, None) for tol in args.tols]
+             + [("lowrank", args.lowrank_tol, ratio) for ratio in args.lowrank])       # (mode, tol, ratio)
     intervals = [i for i in args.intervals if i <= args.updates]
     cases = []
-    for mode, tol in modes:
+    for mode, tol, ratio in modes:
         for interval in intervals:
             wire = Wire()
-            pub = WeightsPublisher(wire, "bench", fp, every=1, budget=1e9, delta=mode,
-                                   quant_tol=args.lowrank_tol if mode == "lowrank" else tol or 0.0,
-                                   lowrank_ratio=tol if mode == "lowrank" else 0.0)
+            pub = WeightsPublisher(wire, "bench", fp, every=1, budget=1e9, delta=mode, quant_tol=tol,
+                                   lowrank_ratio=ratio or 0.0)
             rx = WeightsReceiver(None, "bench", lambda: Policy(cfg.model, action_dim).eval(), fp)
-            cases.append({"mode": mode, "tol": tol, "interval": interval, "pub": pub, "rx": rx, "wire": wire,
+            cases.append({"mode": mode, "tol": tol, "ratio": ratio, "interval": interval, "pub": pub, "rx": rx,
+                          "wire": wire,
                           "sizes": [], "sizes19": [], "encode_s": [], "apply_s": [], "errors": []})
     stale_at = {args.updates - i: None for i in intervals}
     rng = np.random.default_rng(args.seed)
@@ -242,12 +243,11 @@ def run(args) -> dict:
     paper = load_config(args.preset)
     budget, every = paper.cloud.downlink_budget, paper.cloud.publish_every
     rows = [{"mode": "full", "tol": None, "bytes": {str(i): full_size for i in intervals}}]
-    for mode, tol in modes:
-        mine = [c for c in cases if (c["mode"], c["tol"]) == (mode, tol)]
+    for mode, tol, ratio in modes:
+        mine = [c for c in cases if (c["mode"], c["tol"], c["ratio"]) == (mode, tol, ratio)]
         actions = {str(c["interval"]): diff(c["rx"].current()[0]) for c in mine
                    if c["rx"]._loaded_version == c["pub"].version and args.updates % c["interval"] == 0}
-        rows.append({"mode": mode, "tol": args.lowrank_tol if mode == "lowrank" else tol,
-                     "ratio": tol if mode == "lowrank" else None,
+        rows.append({"mode": mode, "tol": tol, "ratio": ratio,
                      "bytes": {str(c["interval"]): float(np.mean(c["sizes"])) for c in mine},
                      "bytes_all": {str(c["interval"]): c["sizes"] for c in mine},
                      "encode_ms": 1000 * float(np.median([s for c in mine for s in c["encode_s"][1:]])),

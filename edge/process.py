@@ -28,8 +28,9 @@ from selfdreamer.protocol.transport_api import TransportAPI
 log = logging.getLogger("selfdreamer.edge")
 
 MAX_RETURN_ROWS = 50                   # EdgeStats.returns keeps the latest rows (the cloud dedupes)
-# edge.max_cloud_lag: before the lag check that starts an episode, the cloud's statistics must count
-# this edge's last episode (their policy_steps >= what they said when it started + its steps); at most
+# edge.max_cloud_lag: before the lag check that starts an episode, the edge waits (this long at most)
+# until the cloud's statistics count its last episode (policy_steps >= what they said when it started
+# + its steps): EdgeProcess._wait_until_counted
 COUNTED_WAIT_S = 15.0
 
 
@@ -249,8 +250,10 @@ class EdgeProcess:
         updates, so the check that follows still sees the learner behind. Counted in
         `learner_wait_s` with the pause itself."""
         expect, self._expect_counted = self._expect_counted, None
+        if expect is None:                                 # no training episode since the last wait
+            return
         t0 = time.monotonic()
-        while expect is not None and not self._out_of_time() and time.monotonic() - t0 < COUNTED_WAIT_S:
+        while not self._out_of_time() and time.monotonic() - t0 < COUNTED_WAIT_S:
             if self.weights.cloud_steps >= expect or time.monotonic() - self.weights.cloud_lag[1] > 10.0:
                 break
             self.stop.wait(0.05)
